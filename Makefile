@@ -1,0 +1,37 @@
+# Set-up is two commands: `make demo` (the main job; CPU when there is no GPU) and `make test`.
+# Both create .venv on first use. torch is installed first and pinned to 2.13.0: on our
+# machines that wheel lies on local disk as a CPU build; a bare `torch` requirement could
+# pull a multi-GB CUDA build. Override with `make TORCH_SPEC='torch>=2.6' test`.
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+TORCH_SPEC ?= torch==2.13.0
+STAMP := $(VENV)/.installed
+
+.PHONY: demo test lint bench clean scenes
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q "$(TORCH_SPEC)"
+	$(PY) -m pip install -q -e ".[dev]"
+	touch $(STAMP)
+
+demo: $(STAMP)
+	$(VENV)/bin/aslam demo --out results/demo
+
+test: $(STAMP)
+	$(PY) -m pytest -q -x tests
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check aslam tools tests
+	$(VENV)/bin/ruff format --check aslam tools tests
+
+bench: $(STAMP)
+	$(VENV)/bin/aslam bench sim
+
+scenes: $(STAMP)
+	$(PY) tools/maze2mjcf.py assets/layouts/paper_mazes.json --out-dir assets/mjcf
+
+clean:
+	rm -rf $(VENV) results

@@ -1,0 +1,44 @@
+"""The ``aslam`` command. Each subcommand is a typed function (tyro) imported on demand."""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+# name -> (module, function, one-line help)
+COMMANDS: dict[str, tuple[str, str, str]] = {
+  "demo": ("aslam.demo", "demo", "Run the demo: robots in env1, write a PNG of walls, trajectories and scans."),
+  "bench": ("aslam.bench", "bench", "Benchmarks that print tables (sim, lidar, slam, train)."),
+  "maze2mjcf": ("aslam.scenes.cli", "maze2mjcf", "Maze layout JSON -> MJCF scenes."),
+}
+
+
+def register(name: str, module: str, func: str, help_text: str) -> None:
+  COMMANDS[name] = (module, func, help_text)
+
+
+def _usage() -> str:
+  width = max(len(n) for n in COMMANDS)
+  lines = ["usage: aslam COMMAND [--help] [options]", "", "commands:"]
+  lines += [f"  {n.ljust(width)}  {h}" for n, (_, _, h) in COMMANDS.items()]
+  return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> None:
+  argv = list(sys.argv[1:] if argv is None else argv)
+  if not argv or argv[0] in ("-h", "--help", "help"):
+    print(_usage())
+    return
+  name, rest = argv[0], argv[1:]
+  if name not in COMMANDS:
+    print(f"aslam: unknown command '{name}'\n\n{_usage()}", file=sys.stderr)
+    raise SystemExit(2)
+  import tyro
+
+  module, func, help_text = COMMANDS[name]
+  fn = getattr(importlib.import_module(module), func)
+  tyro.cli(fn, args=rest, prog=f"aslam {name}", description=help_text)
+
+
+if __name__ == "__main__":
+  main()

@@ -1,0 +1,157 @@
+"""Scene resolution (a built-in name or an MJCF path) and composition with the robot.
+
+Scene conventions (docs/scenes.md): static obstacles are geoms of the world body (or of
+bodies welded to it); geom group 0 is what the lidar sees; contype 1 / conaffinity 2 is
+what the robot touches; box sites whose names start with ``spawn`` are spawn regions.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+__all__ = ["BUILTIN_SCENES", "SceneError", "RobotIndex", "assets_dir", "resolve_scene", "compose_scene"]
+
+BUILTIN_SCENES = ("env1", "env2", "env3", "warehouse")
+ROBOT_PREFIX = "robot/"
+
+
+class SceneError(ValueError):
+  """An unknown scene name, a missing file, or a scene that does not compile."""
+
+
+def assets_dir() -> Path:
+  """The asset folder: ``assets/`` of a source checkout, else the installed copy."""
+  here = Path(__file__).resolve().parent.parent  # .../aslam
+  for cand in (here.parent / "assets", here / "_assets"):
+    if (cand / "mjcf" / "turtlebot3_burger.xml").exists():
+      return cand
+  raise SceneError(f"aslam's assets are missing (looked in {here.parent / 'assets'} and {here / '_assets'})")
+
+
+def resolve_scene(scene: str | Path) -> Path:
+  """A built-in scene name (``env1``, ``env2``, ``env3``, ``warehouse``) or a path to MJCF."""
+  s = str(scene)
+  if s in BUILTIN_SCENES:
+    path = assets_dir() / "mjcf" / f"{s}.xml"
+    if not path.exists():
+      raise SceneError(f"built-in scene '{s}' is not installed (expected {path})")
+    return path
+  path = Path(s).expanduser()
+  if path.suffix.lower() == ".xml" or path.exists():
+    if not path.exists():
+      raise SceneError(f"scene file not found: {path}")
+    if path.is_dir():
+      raise SceneError(f"scene path is a folder, not an MJCF file: {path}")
+    return path.resolve()
+  raise SceneError(f"unknown scene '{s}': use one of {', '.join(BUILTIN_SCENES)} or a path to an MJCF file")
+
+
+@dataclass(frozen=True)
+class RobotIndex:
+  """Where the robot lives inside the composed model."""
+
+  qpos_adr: tuple[int, int, int]
+  """qpos addresses of the x, y and yaw joints."""
+  dof_adr: tuple[int, int, int]
+  """qvel addresses of the x, y and yaw joints."""
+  act_ids: tuple[int, int, int]
+  """actuator ids of the x, y and yaw velocity servos."""
+  body_id: int
+  collision_geoms: tuple[int, ...]
+  """Robot geoms that make contacts."""
+  lidar_pos: tuple[float, float, float]
+  """Lidar optical centre in the robot frame (m)."""
+
+
+def robot_path() -> Path:
+  return assets_dir() / "mjcf" / "turtlebot3_burger.xml"
+
+
+def _load_spec(path: Path, what: str) -> mujoco.MjSpec:
+  try:
+    return mujoco.MjSpec.from_file(str(path))
+  except Exception as e:  # mujoco raises ValueError with the parser's message
+    raise SceneError(f"{what} {path} does not load: {e}") from None
+
+
+def compose_scene(
+  scene: str | Path,
+  timestep: float = 0.02,
+  solver_iterations: int = 20,
+  ls_iterations: int = 10,
+  robot: str | Path | None = None,
+) -> tuple[mujoco.MjModel, RobotIndex]:
+  """Loads a scene, attaches the robot at the origin and compiles the model.
+
+  The robot is attached under the prefix ``robot/``. Physics options set here: the
+  timestep, the implicitfast integrator (the servos' damping is integrated implicitly),
+  solver iteration caps and contacts only between the robot and obstacles.
+  """
+  path = resolve_scene(scene)
+  spec = _load_spec(path, "scene file")
+  rspec = _load_spec(Path(robot) if robot else robot_path(), "robot file")
+  if any(b.name.startswith(ROBOT_PREFIX) for b in spec.bodies):
+    raise SceneError(f"scene {path} already has bodies named '{ROBOT_PREFIX}*'")
+  frame = spec.worldbody.add_frame()
+  frame.attach_body(rspec.body("base"), ROBOT_PREFIX, "")
+  spec.option.timestep = timestep
+  spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+  spec.option.iterations = solver_iterations
+  spec.option.ls_iterations = ls_iterations
+  try:
+    model = spec.compile()
+  except Exception as e:
+    raise SceneError(f"scene {path} does not compile with the robot: {e}") from None
+  return model, robot_index(model)
+
+
+def robot_index(model: mujoco.MjModel) -> RobotIndex:
+  def jid(name: str) -> int:
+    i = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, ROBOT_PREFIX + name)
+    if i < 0:
+      raise SceneError(f"robot joint '{ROBOT_PREFIX + name}' missing from the model")
+    return i
+
+  joints = [jid(n) for n in ("x", "y", "yaw")]
+  acts = []
+  for j in joints:
+    ids = [a for a in range(model.nu) if model.actuator_trntype[a] == mujoco.mjtTrn.mjTRN_JOINT and model.actuator_trnid[a, 0] == j]
+    if len(ids) != 1:
+      raise SceneError(f"expected one velocity actuator on joint {mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, j)}")
+    acts.append(ids[0])
+  body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, ROBOT_PREFIX + "base")
+  col = tuple(int(g) for g in range(model.ngeom) if model.geom_bodyid[g] == body and (model.geom_contype[g] or model.geom_conaffinity[g]))
+  site = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, ROBOT_PREFIX + "lidar")
+  if site < 0:
+    raise SceneError("robot site 'lidar' missing from the robot model")
+  return RobotIndex(
+    qpos_adr=tuple(int(model.jnt_qposadr[j]) for j in joints),
+    dof_adr=tuple(int(model.jnt_dofadr[j]) for j in joints),
+    act_ids=tuple(acts),
+    body_id=int(body),
+    collision_geoms=col,
+    lidar_pos=tuple(float(v) for v in model.site_pos[site]),
+  )
+
+
+def spawn_regions(model: mujoco.MjModel) -> np.ndarray:
+  """Spawn boxes as an (n, 4) array of [x_min, y_min, x_max, y_max] in the world frame.
+
+  From box sites named ``spawn*`` (their world-axis-aligned extent); empty when none.
+  """
+  data = mujoco.MjData(model)
+  mujoco.mj_kinematics(model, data)
+  out = []
+  for s in range(model.nsite):
+    name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_SITE, s) or ""
+    if not name.startswith("spawn") or model.site_type[s] != mujoco.mjtGeom.mjGEOM_BOX:
+      continue
+    c = data.site_xpos[s]
+    r = data.site_xmat[s].reshape(3, 3)
+    half = np.abs(r[:2, :2]) @ model.site_size[s, :2]
+    out.append([c[0] - half[0], c[1] - half[1], c[0] + half[0], c[1] + half[1]])
+  return np.asarray(out, dtype=np.float64).reshape(-1, 4)

@@ -1,0 +1,290 @@
+"""BatchSim: N worlds of one scene plus the TurtleBot3, stepped by MuJoCo-Warp.
+
+``step(v, w)`` advances one control step: the command kernel (wheel-speed limits, servo
+targets), ``substeps`` MJWarp steps each followed by the contact check, the state read-out
+(pose, odometry, IMU) and the lidar scan. On CUDA all of it is one captured graph,
+replayed on the caller's torch stream; every output is a torch view of a Warp array that
+is written in place (the data pointers never change).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import mujoco
+import mujoco_warp as mjw
+import numpy as np
+import torch
+import warp as wp
+
+from aslam.lidar import Lidar, LidarConfig
+from aslam.scenes.registry import compose_scene
+from aslam.sim import kernels as K
+from aslam.sim.spawn import spawn_candidates
+
+__all__ = ["SimConfig", "BatchSim", "SimOverflowError", "default_device"]
+
+
+class SimOverflowError(RuntimeError):
+  """A contact or constraint buffer overflowed: contacts would have been dropped."""
+
+
+def default_device() -> str:
+  """``cuda:0`` when Warp sees a CUDA device, else ``cpu``."""
+  wp.init()
+  return "cuda:0" if wp.is_cuda_available() else "cpu"
+
+
+@dataclass(frozen=True)
+class SimConfig:
+  scene: str = "env1"
+  """Built-in scene name (env1, env2, env3, warehouse) or a path to an MJCF scene file."""
+  num_worlds: int = 4
+  """Number of parallel worlds N."""
+  device: str | None = None
+  """Warp/torch device ('cpu', 'cuda:0'); None picks CUDA when present."""
+  seed: int = 0
+  """Seeds spawn sampling, lidar noise and odometry noise."""
+  control_dt: float = 0.1
+  """Control period (s)."""
+  substeps: int = 5
+  """Physics steps per control step (timestep = control_dt / substeps)."""
+  wheel_radius: float = 0.033
+  wheel_separation: float = 0.160
+  max_wheel_speed: float = 15.0
+  """Wheel speed limit (rad/s); covers the paper's action box (v 0.4 m/s with w 1 rad/s needs 14.5)."""
+  odom_noise: tuple[float, float, float, float] = (0.001, 0.02, 0.001, 0.02)
+  """Odometry noise sd per step: (xy base m, xy per metre, yaw base rad, yaw per rad)."""
+  imu_noise: tuple[float, float] = (0.0, 0.0)
+  """IMU noise sd: (yaw rad, yaw rate rad/s)."""
+  lidar: LidarConfig = field(default_factory=LidarConfig)
+  nconmax: int = 8
+  """Contact slots per world (pooled over all worlds)."""
+  njmax: int = 48
+  """Constraint rows per world."""
+  overflow_check_every: int = 50
+  """Steps between host checks of the overflow flags (each is one small readback)."""
+  broadphase: str = "nxn"
+  """MJWarp broadphase: 'nxn', 'sap_tile' or 'sap_segmented'."""
+  solver_iterations: int = 20
+  ls_iterations: int = 10
+  spawn_margin: float = 0.05
+  """Clearance between the robot's footprint and any obstacle at spawn (m)."""
+  spawn_candidates: int = 4096
+  """Collision-checked spawn poses drawn at start-up; resets pick among them."""
+  capture_graph: bool = True
+  """On CUDA, capture step and reset as CUDA graphs."""
+
+
+class BatchSim:
+  """Batched simulator. See the module docstring; outputs are torch views:
+
+  - ``ranges`` (N, n_beams) lidar readings, ``true_dist`` (N, n_beams) before noise (-1 no hit)
+  - ``min_range`` (N,) smallest reading
+  - ``pose`` (N, 3) ground truth x, y, yaw (yaw wrapped to [-pi, pi))
+  - ``odom`` (N, 3) noisy body-frame increment of the last step, ``odom_gt`` (N, 3) exact
+  - ``imu`` (N, 2) yaw and yaw rate
+  - ``collided`` (N,) int32, 1 if the robot touched an obstacle during the last step;
+    ``penetration`` (N,) deepest contact penetration of the step (m)
+  - ``applied`` (N, 2) the (v, w) actually applied after the wheel-speed limit
+  """
+
+  def __init__(self, cfg: SimConfig):
+    if cfg.num_worlds < 1:
+      raise ValueError(f"num_worlds must be >= 1, got {cfg.num_worlds}")
+    if cfg.substeps < 1 or cfg.control_dt <= 0:
+      raise ValueError(f"need substeps >= 1 and control_dt > 0, got {cfg.substeps}, {cfg.control_dt}")
+    if cfg.broadphase not in ("nxn", "sap_tile", "sap_segmented"):
+      raise ValueError(f"broadphase must be nxn, sap_tile or sap_segmented, got {cfg.broadphase!r}")
+    wp.init()
+    self.cfg = cfg
+    self.device = cfg.device or default_device()
+    self.wp_device = wp.get_device(self.device)
+    self.torch_device = torch.device("cuda", self.wp_device.ordinal) if self.wp_device.is_cuda else torch.device("cpu")
+    self.nworld = n = cfg.num_worlds
+    self.mjm, self.robot = compose_scene(cfg.scene, timestep=cfg.control_dt / cfg.substeps, solver_iterations=cfg.solver_iterations, ls_iterations=cfg.ls_iterations)
+    self.spawn_poses_np = spawn_candidates(self.mjm, self.robot, cfg.spawn_candidates, cfg.spawn_margin, seed=cfg.seed)
+    with wp.ScopedDevice(self.device):
+      self.m = mjw.put_model(self.mjm)
+      self.m.opt.broadphase = mjw.BroadphaseType({"nxn": 0, "sap_tile": 1, "sap_segmented": 2}[cfg.broadphase])
+      self.d = mjw.make_data(self.mjm, nworld=n, nconmax=cfg.nconmax, njmax=cfg.njmax, naccdmax=cfg.nconmax * n)
+      self._alloc()
+      if cfg.lidar.backend == "mjwarp":
+        mjw.forward(self.m, self.d)
+      self.lidar = Lidar(cfg.lidar, self.mjm, n, self.robot.qpos_adr, self.robot.lidar_pos, self.robot.body_id, self.device, seed=cfg.seed, m=self.m, d=self.d)
+    self._views()
+    self._gen = torch.Generator(device=self.torch_device)
+    self._gen.manual_seed(cfg.seed)
+    self.spawn_poses = torch.as_tensor(self.spawn_poses_np, dtype=torch.float32, device=self.torch_device)
+    self._step_graph = self._reset_graph = None
+    self._steps_since_check = 0
+    self.reset()
+    if self.wp_device.is_cuda and cfg.capture_graph:
+      self._capture()
+
+  # --- set-up ------------------------------------------------------------------------------
+
+  def _alloc(self) -> None:
+    n, dev = self.nworld, self.device
+    self.qadr = wp.vec3i(*self.robot.qpos_adr)
+    self.dadr = wp.vec3i(*self.robot.dof_adr)
+    self.act = wp.vec3i(*self.robot.act_ids)
+    robot_geom = np.zeros(self.mjm.ngeom, dtype=np.int32)
+    robot_geom[list(self.robot.collision_geoms)] = 1
+    self._robot_geom = wp.array(robot_geom, dtype=int, device=dev)
+    self._cmd = wp.zeros((n, 2), dtype=float, device=dev)
+    self._applied = wp.zeros((n, 2), dtype=float, device=dev)
+    self._counter = wp.zeros(n, dtype=int, device=dev)
+    self._pose = wp.zeros((n, 3), dtype=float, device=dev)
+    self._prev = wp.zeros((n, 3), dtype=float, device=dev)
+    self._odom = wp.zeros((n, 3), dtype=float, device=dev)
+    self._odom_gt = wp.zeros((n, 3), dtype=float, device=dev)
+    self._imu = wp.zeros((n, 2), dtype=float, device=dev)
+    self._collided = wp.zeros(n, dtype=int, device=dev)
+    self._depth = wp.zeros(n, dtype=float, device=dev)
+    self._overflow = wp.zeros(4, dtype=int, device=dev)
+    self._ones = wp.ones(n, dtype=int, device=dev)
+    self._reset_mask = wp.zeros(n, dtype=int, device=dev)
+    self._reset_pose = wp.zeros((n, 3), dtype=float, device=dev)
+
+  def _views(self) -> None:
+    t = wp.to_torch
+    self.ranges = t(self.lidar.ranges)
+    self.true_dist = t(self.lidar.true_dist)
+    self.min_range = t(self.lidar.min_range)
+    self.pose = t(self._pose)
+    self.odom = t(self._odom)
+    self.odom_gt = t(self._odom_gt)
+    self.imu = t(self._imu)
+    self.collided = t(self._collided)
+    self.penetration = t(self._depth)
+    self.applied = t(self._applied)
+    self._cmd_t = t(self._cmd)
+    self._reset_mask_t = t(self._reset_mask)
+    self._reset_pose_t = t(self._reset_pose)
+
+  def _capture(self) -> None:
+    wp.synchronize_device(self.device)
+    with wp.ScopedDevice(self.device):
+      self._step_impl()  # load modules before capture
+      with wp.ScopedCapture(self.device) as cap:
+        self._step_impl()
+      self._step_graph = cap.graph
+      with wp.ScopedCapture(self.device) as cap:
+        self._reset_impl()
+      self._reset_graph = cap.graph
+    wp.synchronize_device(self.device)
+    self.reset()
+
+  # --- the step -----------------------------------------------------------------------------
+
+  def _step_impl(self) -> None:
+    cfg, m, d, n = self.cfg, self.m, self.d, self.nworld
+    wp.launch(
+      K.command_kernel,
+      dim=n,
+      inputs=[self.qadr, self.act, cfg.wheel_radius, cfg.wheel_separation, cfg.max_wheel_speed, cfg.control_dt, d.qpos, self._cmd],
+      outputs=[d.ctrl, self._applied],
+    )
+    wp.launch(K.clear_step_kernel, dim=n, outputs=[self._collided, self._depth])
+    for _ in range(cfg.substeps):
+      mjw.step(m, d)
+      wp.launch(
+        K.contact_kernel,
+        dim=d.naconmax,
+        inputs=[d.naconmax, self._robot_geom, d.nacon, d.contact.geom, d.contact.worldid, d.contact.dist],
+        outputs=[self._collided, self._depth],
+      )
+      wp.launch(K.overflow_kernel, dim=n, inputs=[d.naconmax, d.njmax, d.nacon, d.nefc], outputs=[self._overflow])
+    self._readout()
+    self.lidar.scan(d.qpos, self._ones, self._counter)
+
+  def _readout(self) -> None:
+    cfg = self.cfg
+    wp.launch(
+      K.readout_kernel,
+      dim=self.nworld,
+      inputs=[self.qadr, self.dadr, cfg.seed, wp.vec4(*cfg.odom_noise), wp.vec2(*cfg.imu_noise), self.d.qpos, self.d.qvel, self._prev],
+      outputs=[self._counter, self._pose, self._odom_gt, self._odom, self._imu, self._prev],
+    )
+
+  def _reset_impl(self) -> None:
+    d = self.d
+    wp.launch(
+      K.reset_kernel,
+      dim=self.nworld,
+      inputs=[self.qadr, self.dadr, self._reset_mask, self._reset_pose],
+      outputs=[d.qpos, d.qvel, d.qacc_warmstart, d.ctrl, self._counter, self._pose, self._prev, self._odom_gt, self._odom, self._imu, self._collided, self._depth, self._applied],
+    )
+    self.lidar.scan(d.qpos, self._reset_mask, self._counter)
+
+  def _run(self, graph, impl) -> None:
+    if graph is not None:
+      wp.capture_launch(graph, stream=wp.stream_from_torch(torch.cuda.current_stream(self.torch_device)))
+    elif self.wp_device.is_cuda:
+      with wp.ScopedDevice(self.device), wp.ScopedStream(wp.stream_from_torch(torch.cuda.current_stream(self.torch_device))):
+        impl()
+    else:
+      with wp.ScopedDevice(self.device):
+        impl()
+
+  # --- public API ---------------------------------------------------------------------------
+
+  def step(self, v: torch.Tensor | float, w: torch.Tensor | float | None = None) -> None:
+    """Advances one control step. ``v`` and ``w`` are (N,) tensors (or scalars), or ``v`` is
+    an (N, 2) tensor of [v, w]. Non-finite commands are replaced by a stop."""
+    if w is None:
+      cmd = torch.as_tensor(v, device=self.torch_device)
+      if cmd.shape != (self.nworld, 2):
+        raise ValueError(f"step(action) needs shape ({self.nworld}, 2), got {tuple(cmd.shape)}")
+      self._cmd_t.copy_(cmd)
+    else:
+      self._cmd_t[:, 0].copy_(torch.as_tensor(v, dtype=torch.float32, device=self.torch_device).expand(self.nworld))
+      self._cmd_t[:, 1].copy_(torch.as_tensor(w, dtype=torch.float32, device=self.torch_device).expand(self.nworld))
+    self._run(self._step_graph, self._step_impl)
+    self._steps_since_check += 1
+    if self._steps_since_check >= self.cfg.overflow_check_every:
+      self.check()
+
+  def sample_spawn(self, count: int) -> torch.Tensor:
+    """``count`` collision-free spawn poses (x, y, yaw) on the device."""
+    idx = torch.randint(len(self.spawn_poses), (count,), generator=self._gen, device=self.torch_device)
+    return self.spawn_poses[idx]
+
+  def reset(self, env_ids: torch.Tensor | None = None, poses: torch.Tensor | None = None) -> None:
+    """Resets the worlds ``env_ids`` (all when None) to ``poses`` (k, 3) or to spawn samples."""
+    if env_ids is None:
+      env_ids = torch.arange(self.nworld, device=self.torch_device)
+    env_ids = torch.as_tensor(env_ids, device=self.torch_device).long().reshape(-1)
+    if poses is None:
+      poses = self.sample_spawn(len(env_ids))
+    poses = torch.as_tensor(poses, dtype=torch.float32, device=self.torch_device).reshape(-1, 3)
+    if len(poses) != len(env_ids):
+      raise ValueError(f"reset: {len(env_ids)} env ids but {len(poses)} poses")
+    self._reset_mask_t.zero_()
+    self._reset_mask_t[env_ids] = 1
+    self._reset_pose_t[env_ids] = poses
+    self._run(self._reset_graph, self._reset_impl)
+
+  def check(self) -> None:
+    """Raises SimOverflowError if a buffer overflowed since the last check (one readback)."""
+    self._steps_since_check = 0
+    flags = self._overflow.numpy()
+    if flags[0]:
+      raise SimOverflowError(
+        f"contact buffer overflow: {flags[1]} contacts in one substep exceed naconmax={self.d.naconmax} "
+        f"({self.cfg.nconmax} per world); raise SimConfig.nconmax"
+      )
+    if flags[2]:
+      raise SimOverflowError(
+        f"constraint buffer overflow: a world needed {flags[3]} constraint rows, njmax={self.d.njmax}; raise SimConfig.njmax"
+      )
+
+  @property
+  def max_contacts_seen(self) -> int:
+    return int(self._overflow.numpy()[1])
+
+  @property
+  def timestep(self) -> float:
+    return self.cfg.control_dt / self.cfg.substeps

@@ -1,0 +1,106 @@
+"""The uncertainty signal U_t: one function of the newest pose's covariance, shared by every
+SLAM backend (the Warp fixed-lag SLAM, gtsam's iSAM2, a toy backend).
+
+Covariance convention (all backends): a 3x3 matrix over gtsam Pose2's tangent coordinates
+(x, y, theta) with right perturbation, i.e. x_true = x_est * Exp(xi), xi ~ N(0, Sigma),
+expressed in the body frame of the estimate.
+
+D-optimality: D(Sigma) = det(Sigma)^(1/3) (the geometric mean of the eigenvalues).
+
+Fixed normalization (default):
+    U = clip( (log D - log d_min) / (log d_max - log d_min), 0, 1 )
+with d_min, d_max fixed in UncertaintyConfig, so the same covariance always gives the same
+U in every env, backend and episode.
+
+Episode normalization (the paper's release, optional): U = (log det Sigma - lo) / (hi - lo)
+per env, where lo is the running minimum of log det Sigma over the episode and hi a
+running maximum that decays towards lo by ``decay`` per step; reset at episode start.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+__all__ = ["UncertaintyConfig", "d_optimality", "log_d_optimality", "u_fixed", "EpisodeNormalizer", "UncertaintySignal"]
+
+_TINY = 1e-30
+
+
+@dataclass(frozen=True)
+class UncertaintyConfig:
+  mode: str = "fixed"
+  """'fixed' (default) or 'episode' (the paper's per-episode normalization)."""
+  d_min: float = 1e-4
+  """D-optimality mapped to U = 0 (e.g. sd 1 cm, 1 cm, 0.01 rad gives about 1e-4)."""
+  d_max: float = 0.1
+  """D-optimality mapped to U = 1 (e.g. sd 0.3 m, 0.3 m, 0.35 rad gives about 0.1)."""
+  decay: float = 0.01
+  """Episode mode: fraction of (hi - lo) by which the running maximum decays per step."""
+
+
+def log_d_optimality(cov: torch.Tensor) -> torch.Tensor:
+  """log det(Sigma)^(1/3) of (..., 3, 3) covariances; non-finite or non-PD input gives +inf-like
+  large values (treated as 'very uncertain')."""
+  cov = torch.as_tensor(cov)
+  sym = 0.5 * (cov + cov.transpose(-1, -2))
+  sign, logdet = torch.linalg.slogdet(sym.double())
+  bad = (sign <= 0) | ~torch.isfinite(logdet) | ~torch.isfinite(sym.double()).all(-1).all(-1)
+  out = logdet / 3.0
+  out = torch.where(bad, torch.full_like(out, 1e3), out)
+  return out.to(cov.dtype if cov.is_floating_point() else torch.float32)
+
+
+def d_optimality(cov: torch.Tensor) -> torch.Tensor:
+  """det(Sigma)^(1/3) of (..., 3, 3) covariances."""
+  return torch.exp(log_d_optimality(cov))
+
+
+def u_fixed(cov: torch.Tensor, d_min: float = 1e-4, d_max: float = 0.1) -> torch.Tensor:
+  """U in [0, 1] from the fixed log-scale normalization of D-optimality."""
+  lo, hi = math.log(d_min), math.log(d_max)
+  return ((log_d_optimality(cov) - lo) / (hi - lo)).clamp(0.0, 1.0)
+
+
+class EpisodeNormalizer:
+  """The paper's per-episode normalization of log det Sigma, per env (torch, batched)."""
+
+  def __init__(self, num_envs: int, device: torch.device | str = "cpu", decay: float = 0.01):
+    self.decay = decay
+    self.lo = torch.full((num_envs,), float("inf"), device=device)
+    self.hi = torch.full((num_envs,), float("-inf"), device=device)
+
+  def reset(self, env_ids: torch.Tensor) -> None:
+    self.lo[env_ids] = float("inf")
+    self.hi[env_ids] = float("-inf")
+
+  def __call__(self, cov: torch.Tensor) -> torch.Tensor:
+    ld = 3.0 * log_d_optimality(cov).to(self.lo.dtype)  # log det
+    self.lo = torch.minimum(self.lo, ld)
+    decayed = self.hi - self.decay * (self.hi - self.lo)
+    self.hi = torch.maximum(torch.where(torch.isfinite(self.hi), decayed, ld), ld)
+    span = (self.hi - self.lo).clamp_min(1e-6)
+    return ((ld - self.lo) / span).clamp(0.0, 1.0)
+
+
+class UncertaintySignal:
+  """U_t for N envs under one UncertaintyConfig: ``u = signal(cov)``; ``signal.reset(ids)``."""
+
+  def __init__(self, cfg: UncertaintyConfig, num_envs: int, device: torch.device | str = "cpu"):
+    if cfg.mode not in ("fixed", "episode"):
+      raise ValueError(f"uncertainty mode must be 'fixed' or 'episode', got {cfg.mode!r}")
+    if not (0 < cfg.d_min < cfg.d_max):
+      raise ValueError(f"need 0 < d_min < d_max, got {cfg.d_min}, {cfg.d_max}")
+    self.cfg = cfg
+    self._episode = EpisodeNormalizer(num_envs, device, cfg.decay) if cfg.mode == "episode" else None
+
+  def reset(self, env_ids: torch.Tensor) -> None:
+    if self._episode is not None:
+      self._episode.reset(env_ids)
+
+  def __call__(self, cov: torch.Tensor) -> torch.Tensor:
+    if self._episode is not None:
+      return self._episode(cov)
+    return u_fixed(cov, self.cfg.d_min, self.cfg.d_max).float()

@@ -33,10 +33,11 @@ _TINY = 1e-30
 class UncertaintyConfig:
   mode: str = "fixed"
   """'fixed' (default) or 'episode' (the paper's per-episode normalization)."""
-  d_min: float = 1e-4
-  """D-optimality mapped to U = 0 (e.g. sd 1 cm, 1 cm, 0.01 rad gives about 1e-4)."""
-  d_max: float = 0.1
-  """D-optimality mapped to U = 1 (e.g. sd 0.3 m, 0.3 m, 0.35 rad gives about 0.1)."""
+  d_min: float = 0.005
+  """D-optimality mapped to U = 0 (sd 5 cm, 5 cm, 0.1 rad gives 0.0063). Calibrated on the Warp
+  SLAM with the paper's noise models (docs/slam.md): a well-localized robot sits near 0.01-0.015."""
+  d_max: float = 0.3
+  """D-optimality mapped to U = 1 (sd 0.4 m, 0.4 m, 0.6 rad gives 0.26): 15 steps of odometry only."""
   decay: float = 0.01
   """Episode mode: fraction of (hi - lo) by which the running maximum decays per step."""
 
@@ -58,7 +59,7 @@ def d_optimality(cov: torch.Tensor) -> torch.Tensor:
   return torch.exp(log_d_optimality(cov))
 
 
-def u_fixed(cov: torch.Tensor, d_min: float = 1e-4, d_max: float = 0.1) -> torch.Tensor:
+def u_fixed(cov: torch.Tensor, d_min: float = 0.005, d_max: float = 0.3) -> torch.Tensor:
   """U in [0, 1] from the fixed log-scale normalization of D-optimality."""
   lo, hi = math.log(d_min), math.log(d_max)
   return ((log_d_optimality(cov) - lo) / (hi - lo)).clamp(0.0, 1.0)

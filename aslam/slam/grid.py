@@ -1,0 +1,122 @@
+"""Per-env 2D log-odds occupancy grid: beam traversal integration.
+
+Grid: ``logodds`` (N, H, W) float32; cell (i, j) (row i along y, column j along x) covers
+[origin + (j, i) * res, origin + (j + 1, i + 1) * res). Integration of one scan from the
+optimized newest pose, beam by beam (one thread per beam): the cells the beam crosses
+(Amanatides-Woo traversal) get ``weight * miss``, the end cell ``weight * hit``; a no-return
+beam (range >= max_range) frees cells up to max_range and marks none; beams at or below
+min_range, or NaN, are skipped. Values are clamped to [-clamp, clamp]: beams update cells
+concurrently with atomic adds, each then removes the part of its own increment that
+overshot the clamp, which is exact for same-sign concurrent updates.
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+
+@wp.func
+def lidar_origin(x: float, y: float, th: float, mount: wp.vec3) -> wp.vec2:
+  c = wp.cos(th)
+  s = wp.sin(th)
+  return wp.vec2(x + c * mount[0] - s * mount[1], y + s * mount[0] + c * mount[1])
+
+
+@wp.func
+def _add_clamped(logodds: wp.array3d[float], e: int, i: int, j: int, delta: float, clamp: float):
+  old = wp.atomic_add(logodds, e, i, j, delta)
+  new = old + delta
+  if delta > 0.0 and new > clamp:
+    wp.atomic_add(logodds, e, i, j, -wp.min(delta, new - clamp))
+  elif delta < 0.0 and new < -clamp:
+    wp.atomic_add(logodds, e, i, j, wp.min(-delta, -clamp - new))
+
+
+@wp.kernel
+def integrate_kernel(
+  # Model:
+  angles: wp.array[float],
+  mount: wp.vec3,
+  rmin: float,
+  rmax: float,
+  origin: wp.vec2,
+  res: float,
+  hit: float,
+  miss: float,
+  clamp: float,
+  # Data in:
+  ranges_in: wp.array2d[float],
+  pose_in: wp.array[wp.vec3d],
+  weight_in: wp.array[float],
+  # Data out:
+  logodds_out: wp.array3d[float],
+):
+  e, b = wp.tid()
+  w = weight_in[e]
+  r = ranges_in[e, b]
+  if w <= 0.0 or not (r > rmin):
+    return
+  is_hit = r < rmax
+  if not is_hit:
+    r = rmax
+  p = pose_in[e]
+  th = float(p[2])
+  o = lidar_origin(float(p[0]), float(p[1]), th, mount)
+  a = th + angles[b]
+  dx = wp.cos(a)
+  dy = wp.sin(a)
+  # grid coordinates in cells
+  gx = (o[0] - origin[0]) / res
+  gy = (o[1] - origin[1]) / res
+  ex = gx + r * dx / res
+  ey = gy + r * dy / res
+  h = logodds_out.shape[1]
+  wd = logodds_out.shape[2]
+  cx = int(wp.floor(gx))
+  cy = int(wp.floor(gy))
+  end_x = int(wp.floor(ex))
+  end_y = int(wp.floor(ey))
+  step_x = 1
+  if dx < 0.0:
+    step_x = -1
+  step_y = 1
+  if dy < 0.0:
+    step_y = -1
+  big = 1.0e30
+  tdx = big
+  tdy = big
+  tmx = big
+  tmy = big
+  if wp.abs(dx) > 1.0e-9:
+    tdx = wp.abs(1.0 / dx)
+    nxt = float(cx + 1) - gx
+    if dx < 0.0:
+      nxt = gx - float(cx)
+    tmx = nxt * tdx
+  if wp.abs(dy) > 1.0e-9:
+    tdy = wp.abs(1.0 / dy)
+    nyt = float(cy + 1) - gy
+    if dy < 0.0:
+      nyt = gy - float(cy)
+    tmy = nyt * tdy
+  max_cells = int(r / res) * 2 + 4
+  for _ in range(max_cells):
+    if cx == end_x and cy == end_y:
+      break
+    if cx >= 0 and cy >= 0 and cx < wd and cy < h:
+      _add_clamped(logodds_out, e, cy, cx, w * miss, clamp)
+    if tmx < tmy:
+      tmx += tdx
+      cx += step_x
+    else:
+      tmy += tdy
+      cy += step_y
+  if is_hit and end_x >= 0 and end_y >= 0 and end_x < wd and end_y < h:
+    _add_clamped(logodds_out, e, end_y, end_x, w * hit, clamp)
+
+
+@wp.kernel
+def clear_map_kernel(mask_in: wp.array[int], logodds_out: wp.array3d[float]):
+  e, i, j = wp.tid()
+  if mask_in[e] != 0:
+    logodds_out[e, i, j] = 0.0

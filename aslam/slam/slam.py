@@ -1,0 +1,472 @@
+"""WarpSlam: batched fixed-lag SLAM for N envs in Warp (log-odds grid, correlative scan
+matching, sliding-window Gauss-Newton, Hessian covariance).
+
+One ``step(ranges, odom)`` per control step, for every env at once:
+
+1. advance: drop the oldest pose if the window is full (anchor or marginalize), append the
+   pose predicted by odometry with its BetweenFactorPose2;
+2. match: coarse-to-fine correlative matching of the scan against the env's map around
+   the prediction; the best candidate becomes a PriorFactorPose2 on the newest pose;
+3. optimize: ``gn_iterations`` damped Gauss-Newton steps over the window;
+4. covariance: the newest pose's 3x3 block of H^-1 at the final estimate (undamped);
+5. map: integrate the scan at the optimized newest pose with a match-dependent weight.
+
+Measurement model of a match (documented choice, see docs/slam.md): quality
+q = s * clip(margin / margin_ref, 0, 1) in [0, 1] from the normalized score s and the
+margin over the best distinct candidate; covariance (body frame of the measurement)
+Sigma = diag(sd_xy(q)^2, sd_xy(q)^2, sd_th(q)^2) + R^T Sigma_spread R with
+sd(q) = sd_max - q (sd_max - sd_min) (release ranges 0.1..0.6 m, 0.2..1.1 rad) and
+Sigma_spread the candidates' weighted spread. No factor when q < min_quality or fewer than
+``min_beams`` beams returned (a degenerate scan: counted in ``degenerate``).
+Map weight: 1 for the first scan of an episode, else w_min + (1 - w_min) q.
+
+Every array is allocated once; on CUDA the step is one captured graph.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import warp as wp
+
+from aslam.slam import grid as G
+from aslam.slam import matching as M
+from aslam.slam import window as W
+
+__all__ = ["SlamConfig", "WarpSlam"]
+
+
+@dataclass(frozen=True)
+class SlamConfig:
+  window: int = 15
+  """Poses in the sliding window (L)."""
+  mode: str = "anchor"
+  """'anchor' (the paper: weak prior on the oldest pose) or 'marginalize' (fixed-lag smoother)."""
+  resolution: float = 0.1
+  """Grid cell size (m)."""
+  grid_size: tuple[int, int] = (200, 200)
+  """Grid cells (rows along y, columns along x)."""
+  grid_origin: tuple[float, float] | None = None
+  """World (x, y) of the grid's lower-left corner; None centres the grid on the origin."""
+  hit: float = 1.0
+  miss: float = -0.35
+  clamp: float = 20.0
+  search_xy: float = 0.5
+  """Coarse search half-width in x and y (m)."""
+  search_th: float = 0.5
+  """Coarse search half-width in heading (rad)."""
+  steps_xy: int = 7
+  steps_th: int = 9
+  refine_levels: int = 2
+  """Fine levels of 3 x 3 x 3 candidates, each at a third of the previous step."""
+  beam_stride: int = 2
+  """The matcher uses every stride-th beam (the map uses all)."""
+  temperature: float = 0.05
+  """Spread-covariance temperature, in normalized score units."""
+  margin_ref: float = 0.1
+  """Margin (normalized score) at which the margin factor of the quality saturates."""
+  sd_xy: tuple[float, float] = (0.1, 0.6)
+  """Scan-match sd in x, y (m) at quality 1 and 0."""
+  sd_th: tuple[float, float] = (0.2, 1.1)
+  """Scan-match sd in heading (rad) at quality 1 and 0."""
+  min_quality: float = 0.05
+  min_beams: int = 8
+  map_weight_min: float = 0.2
+  odom_sd: tuple[float, float, float, float] = (0.10, 0.30, 0.10, 0.30)
+  """Odometry factor sd: (xy base, xy per metre, theta base, theta per rad) (paper: 0.10 + 0.30 |inc|)."""
+  anchor_sd: tuple[float, float, float] = (0.15, 0.15, 0.25)
+  """Gauge prior sd on the oldest pose (and on the start pose)."""
+  gn_iterations: int = 2
+  damping: float = 1e-3
+  capture_graph: bool = True
+
+
+@wp.kernel
+def _finalize_match_kernel(
+  # Model:
+  sd_xy: wp.vec2,
+  sd_th: wp.vec2,
+  margin_ref: float,
+  min_quality: float,
+  min_beams: int,
+  map_weight_min: float,
+  # Data in:
+  used_in: wp.array[int],
+  best_in: wp.array[wp.vec3d],
+  stats_in: wp.array[wp.vec3],
+  spread_in: wp.array[wp.mat33d],
+  count_in: wp.array[int],
+  # Data in/out:
+  map_ready_io: wp.array[int],
+  degenerate_io: wp.array[int],
+  # Data out:
+  meas_out: wp.array2d[wp.vec3d],
+  meas_info_out: wp.array2d[wp.mat33d],
+  meas_ok_out: wp.array2d[int],
+  quality_out: wp.array[float],
+  weight_out: wp.array[float],
+):
+  e = wp.tid()
+  n = count_in[e]
+  used = used_in[e]
+  if used < min_beams:
+    degenerate_io[e] = degenerate_io[e] + 1
+    quality_out[e] = 0.0
+    weight_out[e] = 0.0
+    return
+  if map_ready_io[e] == 0:
+    # first usable scan of the episode: nothing to match against, map it at full weight
+    map_ready_io[e] = 1
+    quality_out[e] = 0.0
+    weight_out[e] = 1.0
+    return
+  st = stats_in[e]
+  q = st[0] * wp.clamp((st[0] - st[1]) / margin_ref, 0.0, 1.0)
+  quality_out[e] = q
+  weight_out[e] = map_weight_min + (1.0 - map_weight_min) * q
+  if q < min_quality:
+    return
+  z = best_in[e]
+  sxy = wp.float64(sd_xy[1] - q * (sd_xy[1] - sd_xy[0]))
+  sth = wp.float64(sd_th[1] - q * (sd_th[1] - sd_th[0]))
+  # world-frame spread -> body frame of the measurement: R^T S R on the xy block
+  c = wp.cos(z[2])
+  s = wp.sin(z[2])
+  zero = wp.float64(0.0)
+  one = wp.float64(1.0)
+  rot = wp.mat33d(c, -s, zero, s, c, zero, zero, zero, one)
+  spread = wp.transpose(rot) @ spread_in[e] @ rot
+  cov = spread + wp.mat33d(sxy * sxy, zero, zero, zero, sxy * sxy, zero, zero, zero, sth * sth)
+  meas_out[e, n - 1] = z
+  meas_info_out[e, n - 1] = wp.inverse(cov)
+  meas_ok_out[e, n - 1] = 1
+
+
+@wp.kernel
+def _newest_kernel(
+  count_in: wp.array[int],
+  pose_in: wp.array2d[wp.vec3d],
+  cov_in: wp.array[wp.mat33d],
+  newest_out: wp.array[wp.vec3d],
+  pose_out: wp.array2d[float],
+  cov_out: wp.array3d[float],
+):
+  """Newest pose (float64 for the map, float32 for torch) and the float32 covariance."""
+  e = wp.tid()
+  p = pose_in[e, count_in[e] - 1]
+  newest_out[e] = p
+  pose_out[e, 0] = float(p[0])
+  pose_out[e, 1] = float(p[1])
+  pose_out[e, 2] = float(p[2])
+  c = cov_in[e]
+  for i in range(3):
+    for j in range(3):
+      cov_out[e, i, j] = float(c[i, j])
+
+
+class WarpSlam:
+  """Batched fixed-lag SLAM implementing ``aslam.slam.SlamBackend``.
+
+  Outputs (torch views, written in place): ``pose`` (N, 3), ``cov`` (N, 3, 3),
+  ``quality`` (N,), ``degenerate`` (N,) int32 count of degenerate scans since reset,
+  ``logodds`` (N, H, W).
+  """
+
+  def __init__(self, cfg: SlamConfig, num_envs: int, beam_angles, lidar_mount, min_range: float = 0.1, max_range: float = 10.0, device: str | None = None):
+    if num_envs < 1:
+      raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+    if cfg.mode not in ("anchor", "marginalize"):
+      raise ValueError(f"SLAM mode must be 'anchor' or 'marginalize', got {cfg.mode!r}")
+    if cfg.window < 2:
+      raise ValueError(f"SLAM window must hold at least 2 poses, got {cfg.window}")
+    if cfg.steps_xy < 1 or cfg.steps_th < 1 or cfg.beam_stride < 1 or cfg.gn_iterations < 1:
+      raise ValueError("SLAM search steps, beam stride and Gauss-Newton iterations must be >= 1")
+    wp.init()
+    from aslam.sim import default_device
+
+    self.cfg = cfg
+    self.num_envs = n = num_envs
+    self.device = device or default_device()
+    self.wp_device = wp.get_device(self.device)
+    self.torch_device = torch.device("cuda", self.wp_device.ordinal) if self.wp_device.is_cuda else torch.device("cpu")
+    self.min_range, self.max_range = float(min_range), float(max_range)
+    h, w = cfg.grid_size
+    if cfg.grid_origin is None:
+      self.grid_origin = (-0.5 * w * cfg.resolution, -0.5 * h * cfg.resolution)
+    else:
+      self.grid_origin = tuple(float(v) for v in cfg.grid_origin)
+    self.mode = W.MODE_ANCHOR if cfg.mode == "anchor" else W.MODE_MARGINALIZE
+    self.anchor_info = wp.mat33d(*np.diag(1.0 / np.square(cfg.anchor_sd)).ravel())
+    self.dims = wp.vec3i(cfg.steps_xy, cfg.steps_xy, cfg.steps_th)
+    sx = 2 * cfg.search_xy / (cfg.steps_xy - 1) if cfg.steps_xy > 1 else 0.0
+    st = 2 * cfg.search_th / (cfg.steps_th - 1) if cfg.steps_th > 1 else 0.0
+    self.coarse_step = (sx, sx, st)
+    self.ncand = cfg.steps_xy * cfg.steps_xy * cfg.steps_th
+    L = cfg.window
+    dev = self.device
+    with wp.ScopedDevice(dev):
+      self.angles = wp.array(np.asarray(beam_angles, dtype=np.float32), dtype=float)
+      self.nbeam = len(beam_angles)
+      self.mount = wp.vec3(*[float(v) for v in lidar_mount])
+      z = lambda *shape, dtype=float: wp.zeros(shape, dtype=dtype)
+      # window state
+      self.count = z(n, dtype=int)
+      self.win_pose = z(n, L, dtype=wp.vec3d)
+      self.prior_mean = z(n, dtype=wp.vec3d)
+      self.prior_info = z(n, dtype=wp.mat33d)
+      self.prior_grad = z(n, dtype=wp.vec3d)
+      self.meas = z(n, L, dtype=wp.vec3d)
+      self.meas_info = z(n, L, dtype=wp.mat33d)
+      self.meas_ok = z(n, L, dtype=int)
+      self.odo = z(n, L, dtype=wp.vec3d)
+      self.odo_info = z(n, L, dtype=wp.mat33d)
+      # scratch
+      self.hd = z(n, L, dtype=wp.mat33d)
+      self.ho = z(n, L, dtype=wp.mat33d)
+      self.g = z(n, L, dtype=wp.vec3d)
+      self.s = z(n, L, dtype=wp.mat33d)
+      self.y = z(n, L, dtype=wp.vec3d)
+      self.cost = z(n, dtype=wp.float64)
+      self.cov64 = z(n, dtype=wp.mat33d)
+      self.newest = z(n, dtype=wp.vec3d)
+      self.scores = z(n, self.ncand)
+      self.fine_scores = z(n, 27)
+      self.best = z(n, dtype=wp.vec3d)
+      self.stats = z(n, dtype=wp.vec3)
+      self.spread = z(n, dtype=wp.mat33d)
+      self.used = z(n, dtype=int)
+      self.map_ready = z(n, dtype=int)
+      self._quality = z(n)
+      self._weight = z(n)
+      self._degenerate = z(n, dtype=int)
+      self._logodds = z(n, h, w)
+      # I/O
+      self._ranges = z(n, self.nbeam)
+      self._odom = z(n, 3)
+      self._pose = z(n, 3)
+      self._cov = z(n, 3, 3)
+      self._reset_mask = z(n, dtype=int)
+      self._reset_pose = z(n, 3)
+    t = wp.to_torch
+    self.pose, self.cov, self.quality, self.degenerate, self.logodds = t(self._pose), t(self._cov), t(self._quality), t(self._degenerate), t(self._logodds)
+    self._ranges_t, self._odom_t = t(self._ranges), t(self._odom)
+    self._reset_mask_t, self._reset_pose_t = t(self._reset_mask), t(self._reset_pose)
+    self._step_graph = self._reset_graph = None
+    self.reset(torch.arange(n, device=self.torch_device), torch.zeros(n, 3, device=self.torch_device))
+    if self.wp_device.is_cuda and cfg.capture_graph:
+      self._capture()
+
+  # --- graphs -------------------------------------------------------------------------------
+
+  def _capture(self) -> None:
+    wp.synchronize_device(self.device)
+    with wp.ScopedDevice(self.device):
+      with wp.ScopedCapture(self.device) as cap:
+        self._reset_impl()
+      self._reset_graph = cap.graph
+      with wp.ScopedCapture(self.device, force_module_load=True) as cap:
+        self._step_impl()
+      self._step_graph = cap.graph
+    wp.synchronize_device(self.device)
+
+  def _run(self, graph, impl) -> None:
+    if graph is not None:
+      wp.capture_launch(graph, stream=wp.stream_from_torch(torch.cuda.current_stream(self.torch_device)))
+    elif self.wp_device.is_cuda:
+      with wp.ScopedDevice(self.device), wp.ScopedStream(wp.stream_from_torch(torch.cuda.current_stream(self.torch_device))):
+        impl()
+    else:
+      with wp.ScopedDevice(self.device):
+        impl()
+
+  # --- stages (each a few launches) ---------------------------------------------------------
+
+  def _advance(self) -> None:
+    cfg = self.cfg
+    wp.launch(
+      W.advance_kernel,
+      dim=self.num_envs,
+      inputs=[self.mode, cfg.window, self.anchor_info, wp.vec4d(*cfg.odom_sd), self._odom],
+      outputs=[self.count, self.win_pose, self.prior_mean, self.prior_info, self.prior_grad, self.meas, self.meas_info, self.meas_ok, self.odo, self.odo_info],
+    )
+
+  def _match(self) -> None:
+    cfg, n = self.cfg, self.num_envs
+    origin = wp.vec2(*self.grid_origin)
+    inv_res = 1.0 / cfg.resolution
+    common = [self.angles, self.mount, cfg.beam_stride, self.min_range, self.max_range, origin, inv_res]
+    wp.launch(W.newest_pose_kernel, dim=n, inputs=[self.count, self.win_pose], outputs=[self.newest])
+    wp.launch(M.count_beams_kernel, dim=n, inputs=[cfg.beam_stride, self.min_range, self.max_range, self._ranges], outputs=[self.used])
+    step = wp.vec3(*self.coarse_step)
+    wp.launch(M.coarse_scores_kernel, dim=(n, self.ncand), inputs=[*common, self.dims, step, self._logodds, self._ranges, self.newest], outputs=[self.scores])
+    wp.launch(M.coarse_select_kernel, dim=n, inputs=[self.dims, step, cfg.temperature, self.scores, self.newest], outputs=[self.best, self.stats, self.spread])
+    fine = list(self.coarse_step)
+    for _ in range(cfg.refine_levels):
+      fine = [f / 3.0 for f in fine]
+      fstep = wp.vec3(*fine)
+      wp.launch(M.refine_kernel, dim=(n, 27), inputs=[*common, fstep, self._logodds, self._ranges, self.best], outputs=[self.fine_scores])
+      wp.launch(M.refine_select_kernel, dim=n, inputs=[fstep, self.fine_scores], outputs=[self.best, self.stats])
+    wp.launch(
+      _finalize_match_kernel,
+      dim=n,
+      inputs=[wp.vec2(*cfg.sd_xy), wp.vec2(*cfg.sd_th), cfg.margin_ref, cfg.min_quality, cfg.min_beams, cfg.map_weight_min, self.used, self.best, self.stats, self.spread, self.count],
+      outputs=[self.map_ready, self._degenerate, self.meas, self.meas_info, self.meas_ok, self._quality, self._weight],
+    )
+
+  def _linearize(self) -> None:
+    wp.launch(
+      W.linearize_kernel,
+      dim=self.num_envs,
+      inputs=[self.mode, self.count, self.win_pose, self.prior_mean, self.prior_info, self.prior_grad, self.meas, self.meas_info, self.meas_ok, self.odo, self.odo_info],
+      outputs=[self.hd, self.ho, self.g, self.cost],
+    )
+
+  def _solve(self, damping: float, apply: bool) -> None:
+    wp.launch(
+      W.solve_kernel,
+      dim=self.num_envs,
+      inputs=[wp.float64(damping), int(apply), self.count, self.hd, self.ho, self.g],
+      outputs=[self.s, self.y, self.win_pose, self.cov64],
+    )
+
+  def optimize(self, iterations: int | None = None) -> None:
+    """``iterations`` damped Gauss-Newton steps, then the undamped newest-pose covariance."""
+    for _ in range(self.cfg.gn_iterations if iterations is None else iterations):
+      self._linearize()
+      self._solve(self.cfg.damping, True)
+    self._linearize()
+    self._solve(0.0, False)
+
+  def _outputs(self) -> None:
+    wp.launch(_newest_kernel, dim=self.num_envs, inputs=[self.count, self.win_pose, self.cov64], outputs=[self.newest, self._pose, self._cov])
+
+  def _integrate(self) -> None:
+    cfg = self.cfg
+    wp.launch(
+      G.integrate_kernel,
+      dim=(self.num_envs, self.nbeam),
+      inputs=[self.angles, self.mount, self.min_range, self.max_range, wp.vec2(*self.grid_origin), cfg.resolution, cfg.hit, cfg.miss, cfg.clamp, self._ranges, self.newest, self._weight],
+      outputs=[self._logodds],
+    )
+
+  def _step_impl(self) -> None:
+    self._advance()
+    self._match()
+    self.optimize()
+    self._outputs()
+    self._integrate()
+
+  def _reset_impl(self) -> None:
+    h, w = self.cfg.grid_size
+    wp.launch(
+      W.reset_window_kernel,
+      dim=self.num_envs,
+      inputs=[self.anchor_info, self._reset_mask, self._reset_pose],
+      outputs=[self.count, self.win_pose, self.prior_mean, self.prior_info, self.prior_grad, self.meas_ok, self.cov64],
+    )
+    wp.launch(W.reset_aux_kernel, dim=self.num_envs, inputs=[self._reset_mask], outputs=[self.map_ready, self._degenerate, self._quality])
+    wp.launch(G.clear_map_kernel, dim=(self.num_envs, h, w), inputs=[self._reset_mask], outputs=[self._logodds])
+    self._outputs()
+
+  # --- public API ---------------------------------------------------------------------------
+
+  def reset(self, env_ids: torch.Tensor, poses: torch.Tensor) -> None:
+    """Starts envs ``env_ids`` at known ``poses`` (k, 3): empty map, one-pose window."""
+    env_ids = torch.as_tensor(env_ids, device=self.torch_device).long().reshape(-1)
+    poses = torch.as_tensor(poses, dtype=torch.float32, device=self.torch_device).reshape(-1, 3)
+    if len(poses) != len(env_ids):
+      raise ValueError(f"reset: {len(env_ids)} env ids but {len(poses)} poses")
+    self._reset_mask_t.zero_()
+    self._reset_mask_t[env_ids] = 1
+    self._reset_pose_t[env_ids] = poses
+    self._run(self._reset_graph, self._reset_impl)
+
+  def step(self, scans: torch.Tensor, odometry: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """One control step for every env; returns torch views (pose (N, 3), cov (N, 3, 3))."""
+    self._ranges_t.copy_(torch.as_tensor(scans, device=self.torch_device))
+    self._odom_t.copy_(torch.as_tensor(odometry, device=self.torch_device))
+    self._run(self._step_graph, self._step_impl)
+    return self.pose, self.cov
+
+  # --- factor export / import (gtsam validation, tests) ---------------------------------------
+
+  def export_window(self, env: int) -> dict:
+    """The current window of one env: everything another backend needs to rebuild the problem.
+
+    Keys: ``mode``; ``poses`` (n, 3) current estimates (oldest first); ``prior``:
+    {"mean", "info", "grad"} (anchor: PriorFactorPose2(mean, info^-1), grad = 0; marginalize:
+    linear container at ``mean``: 1/2 d' info d + grad' d, d = Log(mean^-1 x0));
+    ``odometry``: list of (i-1, i, measurement (3,), covariance (3, 3)); ``scans``: list of
+    (i, measurement (3,), covariance (3, 3)). All float64 numpy, gtsam Pose2 conventions.
+    """
+    wp.synchronize_device(self.device)
+    n = int(self.count.numpy()[env])
+    poses = self.win_pose.numpy()[env, :n].astype(np.float64)
+    odo, odo_info = self.odo.numpy()[env], self.odo_info.numpy()[env]
+    meas, meas_info, ok = self.meas.numpy()[env], self.meas_info.numpy()[env], self.meas_ok.numpy()[env]
+    return {
+      "mode": self.cfg.mode,
+      "poses": poses,
+      "prior": {"mean": self.prior_mean.numpy()[env].copy(), "info": self.prior_info.numpy()[env].copy(), "grad": self.prior_grad.numpy()[env].copy()},
+      "odometry": [(i - 1, i, odo[i].copy(), np.linalg.inv(odo_info[i])) for i in range(1, n)],
+      "scans": [(i, meas[i].copy(), np.linalg.inv(meas_info[i])) for i in range(n) if ok[i]],
+    }
+
+  def import_window(self, env: int, window: dict) -> None:
+    """Loads a window (the ``export_window`` format) into env ``env`` (tests, validation)."""
+    L = self.cfg.window
+    poses = np.asarray(window["poses"], dtype=np.float64)
+    n = len(poses)
+    if not 1 <= n <= L:
+      raise ValueError(f"window must hold 1..{L} poses, got {n}")
+
+    def put(arr, value, idx=None):
+      a = arr.numpy()
+      if idx is None:
+        a[env] = value
+      else:
+        a[env, idx] = value
+      arr.assign(a)
+
+    put(self.count, n)
+    wp_pose = self.win_pose.numpy()
+    wp_pose[env, :n] = poses
+    self.win_pose.assign(wp_pose)
+    put(self.prior_mean, window["prior"]["mean"])
+    put(self.prior_info, window["prior"]["info"])
+    put(self.prior_grad, window["prior"].get("grad", np.zeros(3)))
+    ok = np.zeros(L, dtype=np.int32)
+    meas, meas_info = self.meas.numpy(), self.meas_info.numpy()
+    for i, z, cov in window["scans"]:
+      ok[i] = 1
+      meas[env, i] = z
+      meas_info[env, i] = np.linalg.inv(cov)
+    self.meas.assign(meas)
+    self.meas_info.assign(meas_info)
+    okall = self.meas_ok.numpy()
+    okall[env] = ok
+    self.meas_ok.assign(okall)
+    odo, odo_info = self.odo.numpy(), self.odo_info.numpy()
+    for _, i, u, cov in window["odometry"]:
+      odo[env, i] = u
+      odo_info[env, i] = np.linalg.inv(cov)
+    self.odo.assign(odo)
+    self.odo_info.assign(odo_info)
+
+  def window_poses(self, env: int) -> np.ndarray:
+    wp.synchronize_device(self.device)
+    return self.win_pose.numpy()[env, : int(self.count.numpy()[env])].copy()
+
+  def newest_covariance(self, env: int) -> np.ndarray:
+    """float64 newest-pose covariance of env (the last ``optimize``)."""
+    wp.synchronize_device(self.device)
+    return self.cov64.numpy()[env].copy()
+
+  @property
+  def grid_extent(self) -> tuple[float, float, float, float]:
+    """(x_min, x_max, y_min, y_max) of the grid, for plotting."""
+    h, w = self.cfg.grid_size
+    x0, y0 = self.grid_origin
+    return (x0, x0 + w * self.cfg.resolution, y0, y0 + h * self.cfg.resolution)

@@ -68,7 +68,7 @@ class SimConfig:
   broadphase: str = "nxn"
   """MJWarp broadphase: 'nxn', 'sap_tile' or 'sap_segmented'."""
   solver_iterations: int = 20
-  ls_iterations: int = 10
+  ls_iterations: int = 20
   spawn_margin: float = 0.05
   """Clearance between the robot's footprint and any obstacle at spawn (m)."""
   spawn_candidates: int = 4096
@@ -108,6 +108,9 @@ class BatchSim:
     with wp.ScopedDevice(self.device):
       self.m = mjw.put_model(self.mjm)
       self.m.opt.broadphase = mjw.BroadphaseType({"nxn": 0, "sap_tile": 1, "sap_segmented": 2}[cfg.broadphase])
+      # solver / line-search iteration caps only bound convergence; buffer overflows stay reported
+      quiet = int(mjw.OverflowType.ITERATIONS | mjw.OverflowType.LS_ITERATIONS)
+      self.m.opt.warn_overflow = int(self.m.opt.warn_overflow) & ~quiet
       self.d = mjw.make_data(self.mjm, nworld=n, nconmax=cfg.nconmax, njmax=cfg.njmax, naccdmax=cfg.nconmax * n)
       self._alloc()
       if cfg.lidar.backend == "mjwarp":
@@ -180,6 +183,11 @@ class BatchSim:
   # --- the step -----------------------------------------------------------------------------
 
   def _step_impl(self) -> None:
+    self._step_physics()
+    self.lidar.scan(self.d.qpos, self._ones, self._counter)
+
+  def _step_physics(self) -> None:
+    """Command kernel, the physics substeps with contact checks, and the state read-out."""
     cfg, m, d, n = self.cfg, self.m, self.d, self.nworld
     wp.launch(
       K.command_kernel,
@@ -198,7 +206,6 @@ class BatchSim:
       )
       wp.launch(K.overflow_kernel, dim=n, inputs=[d.naconmax, d.njmax, d.nacon, d.nefc], outputs=[self._overflow])
     self._readout()
-    self.lidar.scan(d.qpos, self._ones, self._counter)
 
   def _readout(self) -> None:
     cfg = self.cfg

@@ -261,15 +261,19 @@ class WarpSlam:
   # --- graphs -------------------------------------------------------------------------------
 
   def _capture(self) -> None:
+    """Captures reset and step as graphs (after one eager step, so every module is loaded),
+    then resets every env."""
+    self._run(None, self._step_impl)
     wp.synchronize_device(self.device)
     with wp.ScopedDevice(self.device):
       with wp.ScopedCapture(self.device) as cap:
         self._reset_impl()
       self._reset_graph = cap.graph
-      with wp.ScopedCapture(self.device, force_module_load=True) as cap:
+      with wp.ScopedCapture(self.device) as cap:
         self._step_impl()
       self._step_graph = cap.graph
     wp.synchronize_device(self.device)
+    self.reset(torch.arange(self.num_envs, device=self.torch_device), torch.zeros(self.num_envs, 3, device=self.torch_device))
 
   def _run(self, graph, impl) -> None:
     if graph is not None:

@@ -1,0 +1,243 @@
+"""Benchmarks that print tables: ``aslam bench sim``, ``aslam bench slam``, ``aslam bench all``.
+
+Every stage is timed as its own captured CUDA graph (or a plain launch sequence on the
+CPU): warm-up replays first, then ``repeats`` batches of ``reps`` replays, each batch timed
+with a device synchronization; the table shows the median per replay. Variants are timed in
+the same process, on the same card.
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+import warp as wp
+
+__all__ = ["bench", "time_stage"]
+
+
+def time_stage(fn, device: str, reps: int = 20, repeats: int = 5, warmup: int = 3, graph: bool = True) -> float:
+  """Median milliseconds per call of ``fn`` (a launch sequence), as a graph on CUDA."""
+  dev = wp.get_device(device)
+  with wp.ScopedDevice(device):
+    fn()
+    wp.synchronize_device(device)
+    g = None
+    if dev.is_cuda and graph:
+      with wp.ScopedCapture(device) as cap:
+        fn()
+      g = cap.graph
+    run = (lambda: wp.capture_launch(g)) if g is not None else fn
+    for _ in range(warmup):
+      run()
+    wp.synchronize_device(device)
+    times = []
+    for _ in range(repeats):
+      t0 = time.perf_counter()
+      for _ in range(reps):
+        run()
+      wp.synchronize_device(device)
+      times.append((time.perf_counter() - t0) * 1e3 / reps)
+  return statistics.median(times)
+
+
+@dataclass
+class _Row:
+  stage: str
+  n: int
+  variant: str
+  ms: float
+
+  @property
+  def steps_per_s(self) -> float:
+    return self.n / (self.ms * 1e-3)
+
+
+def _print_table(title: str, rows: list[_Row]) -> None:
+  print(f"\n{title}")
+  print(f"| {'stage':<14} | {'N':>6} | {'variant':<34} | {'ms/step':>8} | {'env-steps/s':>12} |")
+  print(f"|{'-' * 16}|{'-' * 8}|{'-' * 36}|{'-' * 10}|{'-' * 14}|")
+  for r in rows:
+    print(f"| {r.stage:<14} | {r.n:>6} | {r.variant:<34} | {r.ms:>8.3f} | {r.steps_per_s:>12,.0f} |")
+
+
+def _drive(sim, k: int) -> None:
+  """A few steps of a wandering command so that contacts and scans are realistic."""
+  g = torch.Generator(device=sim.torch_device)
+  g.manual_seed(0)
+  for _ in range(k):
+    v = 0.2 + 0.2 * torch.rand(sim.nworld, device=sim.torch_device, generator=g)
+    w = 2 * torch.rand(sim.nworld, device=sim.torch_device, generator=g) - 1
+    sim.step(v, w)
+
+
+def bench_sim(sizes, scene: str, device: str, variants: list[str], reps: int) -> list[_Row]:
+  from aslam.lidar import LidarConfig
+  from aslam.sim import BatchSim, SimConfig
+
+  presets = {
+    "5 substeps, mesh lidar": {},
+    "2 substeps, mesh lidar": {"substeps": 2},
+    "5 substeps, mjwarp rays + bvh": {"lidar": LidarConfig(backend="mjwarp", mjwarp_bvh=True)},
+    "5 substeps, mjwarp rays, no bvh": {"lidar": LidarConfig(backend="mjwarp", mjwarp_bvh=False)},
+    "5 substeps, sap_tile broadphase": {"broadphase": "sap_tile"},
+  }
+  rows = []
+  for n in sizes:
+    for name in variants:
+      cfg = replace(SimConfig(scene=scene, num_worlds=n, device=device), **presets[name])
+      sim = BatchSim(cfg)
+      _drive(sim, 20)
+      sim.check()
+      def physics():
+        sim._step_physics()
+
+      rows.append(_Row("physics", n, name, time_stage(physics, device, reps)))
+      ones = sim._ones
+      rows.append(_Row("lidar", n, name, time_stage(lambda: sim.lidar.scan(sim.d.qpos, ones, sim._counter), device, reps)))
+      rows.append(_Row("sim step", n, name, time_stage(sim._step_impl, device, reps)))
+      sim.check()
+      print(f"  done N={n} {name}: max contacts in a substep {sim.max_contacts_seen}", flush=True)
+      del sim
+  return rows
+
+
+def bench_slam(sizes, scene: str, device: str, reps: int, modes=("anchor",)) -> list[_Row]:
+  from aslam.sim import BatchSim, SimConfig
+  from aslam.slam import SlamConfig, WarpSlam
+
+  rows = []
+  for n in sizes:
+    for mode in modes:
+      sim = BatchSim(SimConfig(scene=scene, num_worlds=n, device=device, spawn_margin=0.3))
+      slam = WarpSlam(SlamConfig(mode=mode), n, sim.lidar.angles_np, sim.robot.lidar_pos, device=device)
+      slam.reset(torch.arange(n, device=sim.torch_device), sim.pose.clone())
+      for _ in range(30):
+        _drive(sim, 1)
+        slam.step(sim.ranges, sim.odom)
+      slam._ranges_t.copy_(sim.ranges)
+      slam._odom_t.copy_(sim.odom)
+      stages = {
+        "advance": slam._advance,
+        "match": slam._match,
+        "gauss-newton": lambda: [f() for _ in range(slam.cfg.gn_iterations) for f in (slam._linearize, lambda: slam._solve(slam.cfg.damping, True))],
+        "covariance": lambda: (slam._linearize(), slam._solve(0.0, False)),
+        "map update": slam._integrate,
+        "slam step": slam._step_impl,
+      }
+      for name, fn in stages.items():
+        rows.append(_Row(name, n, mode, time_stage(fn, device, reps)))
+      print(f"  done N={n} {mode}", flush=True)
+      del sim, slam
+  return rows
+
+
+def slam_accuracy(scene: str, device: str, n: int = 64, steps: int = 600, seed: int = 0) -> dict:
+  """ATE of the Warp SLAM and Pearson corr(position error, U shifted by the best lag) under a
+  scripted wandering policy."""
+  from aslam.sim import BatchSim, SimConfig
+  from aslam.slam import SlamConfig, WarpSlam
+  from aslam.uncertainty import u_fixed
+
+  sim = BatchSim(SimConfig(scene=scene, num_worlds=n, device=device, seed=seed, spawn_margin=0.3))
+  slam = WarpSlam(SlamConfig(), n, sim.lidar.angles_np, sim.robot.lidar_pos, device=device)
+  slam.reset(torch.arange(n, device=sim.torch_device), sim.pose.clone())
+  errs, us, cols = [], [], []
+  for k in range(steps):
+    v, w = wander(sim.ranges, k)
+    sim.step(v, w)
+    pose, cov = slam.step(sim.ranges, sim.odom)
+    errs.append((pose[:, :2] - sim.pose[:, :2]).norm(dim=1))
+    us.append(u_fixed(cov))
+    cols.append(sim.collided.clone())
+  err = torch.stack(errs).cpu().numpy()  # (T, N)
+  u = torch.stack(us).cpu().numpy()
+  collided = torch.stack(cols).cpu().numpy().any(0)
+  keep = ~collided
+  ate = float(np.sqrt(np.mean(err[:, keep] ** 2)))
+  best_lag, best_r = lagged_correlation(err[:, keep], u[:, keep])
+  return {"scene": scene, "envs": int(keep.sum()), "steps": steps, "ate_rmse_m": ate, "best_lag": best_lag, "pearson": best_r, "mean_u": float(u.mean())}
+
+
+def wander(ranges: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+  """A reactive scripted policy: forward, turn away from the nearer side near obstacles."""
+  nb = ranges.shape[1]
+  front = ranges[:, nb // 3 : 2 * nb // 3].min(1).values
+  left = ranges[:, 2 * nb // 3 :].min(1).values
+  right = ranges[:, : nb // 3].min(1).values
+  turn = torch.where(left > right, 1.0, -1.0)
+  v = torch.where(front < 0.6, torch.full_like(front, 0.05), torch.full_like(front, 0.3))
+  w = torch.where(front < 0.6, turn, 0.4 * torch.sin(torch.full_like(front, k / 25.0)))
+  return v, w
+
+
+def lagged_correlation(err: np.ndarray, u: np.ndarray, max_lag: int = 50) -> tuple[int, float]:
+  """Lag L >= 0 maximizing the Pearson correlation of err[t] with u[t + L] (U lags the error),
+  pooled over envs; returns (L, r)."""
+  best = (0, -1.0)
+  for lag in range(0, max_lag + 1):
+    a = err[: len(err) - lag].ravel()
+    b = u[lag:].ravel()
+    if a.std() < 1e-12 or b.std() < 1e-12:
+      continue
+    r = float(np.corrcoef(a, b)[0, 1])
+    if r > best[1]:
+      best = (lag, r)
+  return best
+
+
+def bench(
+  what: str = "all",
+  sizes: tuple[int, ...] = (1024, 4096, 8192, 16384),
+  scene: str = "env1",
+  device: str | None = None,
+  reps: int = 20,
+  sim_variants: tuple[str, ...] = (
+    "5 substeps, mesh lidar",
+    "2 substeps, mesh lidar",
+    "5 substeps, mjwarp rays + bvh",
+    "5 substeps, sap_tile broadphase",
+  ),
+  accuracy_envs: int = 64,
+  out: Path | None = None,
+) -> None:
+  """Prints benchmark tables.
+
+  Args:
+    what: 'sim', 'slam', 'accuracy' or 'all'.
+    sizes: numbers of worlds.
+    scene: scene name or MJCF path.
+    device: warp device (default: CUDA if present).
+    reps: replays per timed batch.
+    sim_variants: simulator variants to compare.
+    accuracy_envs: envs for the SLAM accuracy run.
+    out: optional JSON file for the raw numbers.
+  """
+  from aslam.sim import default_device
+
+  wp.config.quiet = True
+  device = device or default_device()
+  name = wp.get_device(device).name
+  print(f"device: {device} ({name}), warp {wp.__version__}, torch {torch.__version__}, date {time.strftime('%Y-%m-%d')}")
+  results = {"device": name, "date": time.strftime("%Y-%m-%d")}
+  if what in ("sim", "all"):
+    rows = bench_sim(sizes, scene, device, list(sim_variants), reps)
+    _print_table(f"simulator ({scene})", rows)
+    results["sim"] = [r.__dict__ for r in rows]
+  if what in ("slam", "all"):
+    rows = bench_slam(sizes, scene, device, reps, modes=("anchor", "marginalize"))
+    _print_table(f"Warp SLAM ({scene})", rows)
+    results["slam"] = [r.__dict__ for r in rows]
+  if what in ("accuracy", "all"):
+    acc = slam_accuracy(scene, device, n=accuracy_envs)
+    print(f"\nSLAM accuracy ({scene}, {acc['envs']} envs without collision, {acc['steps']} steps, wander policy): "
+          f"ATE RMSE {acc['ate_rmse_m']:.4f} m, Pearson corr(error, U shifted by {acc['best_lag']} steps) = {acc['pearson']:.3f}, mean U {acc['mean_u']:.3f}")
+    results["accuracy"] = acc
+  if out is not None:
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(results, indent=1))

@@ -31,8 +31,8 @@ __all__ = ["ToySlamConfig", "GroundTruthNoiseSlam", "se2_exp", "se2_compose", "g
 
 @dataclass(frozen=True)
 class ToySlamConfig:
-  sd: tuple[float, float, float] = (0.05, 0.05, 0.05)
-  """Noise sd of (x, y, theta) right after a reset (m, m, rad)."""
+  sd: tuple[float, float, float] = (0.1, 0.1, 0.1)
+  """Noise sd of (x, y, theta) right after a reset (m, m, rad); D-optimality sd^2 = 0.01 for equal sds."""
   growth: float = 0.0
   """The sd grows linearly with steps since reset: sd_t = sd * (1 + growth * t); 0 keeps it fixed."""
   seed: int = 0

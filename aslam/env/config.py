@@ -1,0 +1,107 @@
+"""Configuration of the Active-SLAM environment (one frozen dataclass per part)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import torch
+
+from aslam.reward import RewardConfig
+from aslam.sim import SimConfig
+from aslam.slam import SlamConfig
+from aslam.slam.toy import ToySlamConfig
+from aslam.uncertainty import UncertaintyConfig
+
+__all__ = ["ActionConfig", "EnvConfig", "action_to_command", "obs_dim"]
+
+
+@dataclass(frozen=True)
+class ActionConfig:
+  """How the policy's unbounded Gaussian action a = (a0, a1) becomes the command (v, w).
+
+  mode 'tanh' (default): v = v_max / 2 * (1 + tanh a0) in (0, v_max), w = w_max * tanh a1 in (-w_max, w_max);
+  mode 'clip': the same with tanh replaced by clip(., -1, 1), so v in [0, v_max], w in [-w_max, w_max].
+  a = 0 (the initial policy mean) drives at v_max / 2 straight ahead.
+  """
+
+  mode: Literal["tanh", "clip"] = "tanh"
+  """Squashing of the raw action: 'tanh' (smooth, open interval) or 'clip'."""
+  v_max: float = 0.4
+  """Largest forward speed (m/s); v is never negative."""
+  w_max: float = 1.0
+  """Largest turn rate magnitude (rad/s)."""
+
+
+def action_to_command(actions: torch.Tensor, cfg: ActionConfig) -> torch.Tensor:
+  """(N, 2) raw actions -> (N, 2) commands [v, w] (see ``ActionConfig``)."""
+  s = torch.tanh(actions) if cfg.mode == "tanh" else actions.clamp(-1.0, 1.0)
+  return torch.stack([0.5 * cfg.v_max * (1.0 + s[:, 0]), cfg.w_max * s[:, 1]], dim=-1)
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+  sim: SimConfig = field(default_factory=SimConfig)
+  """Simulator (scene, number of worlds, seed, device); the train CLI sets scene, num_worlds, seed and
+  device from its own fields."""
+  slam: Literal["warp", "toy"] = "warp"
+  """SLAM backend: 'warp' (aslam.slam.WarpSlam, the fixed-lag GPU SLAM) or 'toy'
+  (GroundTruthNoiseSlam: true pose plus noise of a known covariance)."""
+  warp_slam: SlamConfig = field(default_factory=SlamConfig)
+  """Configuration of the Warp SLAM (used when slam == 'warp')."""
+  toy_slam: ToySlamConfig = field(default_factory=ToySlamConfig)
+  """Noise of the toy backend (used when slam == 'toy')."""
+  uncertainty: UncertaintyConfig = field(default_factory=UncertaintyConfig)
+  """How U_t is made from the newest pose covariance."""
+  reward: RewardConfig = field(default_factory=RewardConfig)
+  """Reward constants."""
+  action: ActionConfig = field(default_factory=ActionConfig)
+  """Action squashing into (v, w)."""
+  variant: Literal["uncertainty", "exploratory"] = "uncertainty"
+  """'uncertainty': U_t in the observation and the U reward terms; 'exploratory': neither, I = 1."""
+  episode_length: int = 2048
+  """Steps after which an episode times out (time_outs set, bootstrapped by PPO)."""
+  collision_range: float = 0.3
+  """An episode ends by collision when the smallest lidar reading is below this (m; the release's
+  0.30 m); 0 disables the lidar criterion. Readings are clamped at the lidar's 0.1 m minimum."""
+  terminate_on_contact: bool = True
+  """Also end the episode by collision on physical contact (sim.collided): covers the robot's
+  back and sides, which the front 180 degree scan cannot see."""
+  auto_reset: bool = True
+  """Reset finished envs inside ``step`` (spawn sampling, SLAM reset). False leaves them as they are
+  (for play/evaluation, which stops at the end of the episode)."""
+  spawn_clearance: float = 0.35
+  """Spawn poses keep at least this 2D distance (m) between the lidar centre and any static obstacle
+  (aslam.env.spawn): above collision_range, so no episode ends before the robot moves; 0 keeps all of
+  the sim's candidates."""
+  u_at_reset: float = 0.0
+  """U shown in the observation right after a reset (the start pose is known). On the first step of
+  an episode U_{t-1} is taken equal to U_t, so no delta term is paid for the SLAM's first covariance."""
+  privileged_critic: bool = False
+  """Add the observation group 'privileged' for the critic: the SLAM pose error in the estimate's frame
+  (dx, dy, dyaw), U_t and the episode progress t / episode_length."""
+  visited_capacity: int = 4096
+  """Hash-table slots per env for visited cells (a power of two; see aslam.env.visited)."""
+  visited_max_probes: int = 64
+  """Linear-probing limit; an update that reaches it counts as overflow (no reward, logged)."""
+
+  def __post_init__(self) -> None:
+    if self.variant not in ("uncertainty", "exploratory"):
+      raise ValueError(f"variant must be 'uncertainty' or 'exploratory', got {self.variant!r}")
+    if self.slam not in ("warp", "toy"):
+      raise ValueError(f"slam must be 'warp' or 'toy', got {self.slam!r}")
+    if self.action.mode not in ("tanh", "clip"):
+      raise ValueError(f"action.mode must be 'tanh' or 'clip', got {self.action.mode!r}")
+    if self.episode_length < 1:
+      raise ValueError(f"episode_length must be >= 1, got {self.episode_length}")
+    if self.collision_range < 0:
+      raise ValueError(f"collision_range must be >= 0, got {self.collision_range}")
+
+  @property
+  def use_uncertainty(self) -> bool:
+    return self.variant == "uncertainty"
+
+
+def obs_dim(cfg: EnvConfig) -> int:
+  """Size of the 'policy' observation: n_beams + yaw (+ U in the uncertainty variant)."""
+  return cfg.sim.lidar.n_beams + 1 + int(cfg.use_uncertainty)

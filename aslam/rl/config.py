@@ -1,0 +1,193 @@
+"""Training configuration: the paper's PPO + GRU defaults as typed dataclasses, and their
+translation into the rsl-rl 5.x ``train_cfg`` dict.
+
+Defaults (release, docs/training.md): one GRU layer of 256, MLP [256, 256] ELU, initial action
+sd 0.1, observation normalization; 512 steps per env per iteration, 500 iterations, lr 3e-4
+fixed, gamma 0.999, GAE lambda 0.95, clip 0.2, entropy 0.005, 4 epochs, 25 mini-batches,
+grad norm 0.5.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import typing
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+from aslam.env.config import EnvConfig
+
+__all__ = ["PolicyConfig", "PPOConfig", "TrainConfig", "resolve", "rsl_rl_cfg", "to_dict", "from_dict"]
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+  rnn_type: Literal["gru", "lstm"] = "gru"
+  """Recurrent cell of actor and critic."""
+  rnn_hidden_dim: int = 256
+  """Hidden size of the recurrent layer(s)."""
+  rnn_num_layers: int = 1
+  """Stacked recurrent layers."""
+  hidden_dims: tuple[int, ...] = (256, 256)
+  """MLP layers after the recurrent layer."""
+  activation: str = "elu"
+  """MLP activation (rsl-rl names: elu, relu, tanh, ...)."""
+  init_std: float = 0.1
+  """Initial sd of the Gaussian action distribution (learned, state independent)."""
+  obs_normalization: bool = True
+  """Running mean / sd normalization of the observations (part of the exported actor)."""
+  critic_recurrent: bool = True
+  """The critic has its own recurrent layer (False: an MLP critic)."""
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+  learning_rate: float = 3e-4
+  """Adam learning rate."""
+  schedule: Literal["fixed", "adaptive"] = "fixed"
+  """'fixed' learning rate, or rsl-rl's KL-adaptive schedule."""
+  desired_kl: float = 0.01
+  """Target KL of the adaptive schedule."""
+  gamma: float = 0.999
+  """Discount factor."""
+  lam: float = 0.95
+  """GAE lambda."""
+  clip_param: float = 0.2
+  """PPO ratio clip (also the value clip)."""
+  entropy_coef: float = 0.005
+  """Entropy bonus coefficient."""
+  value_loss_coef: float = 1.0
+  """Value loss coefficient."""
+  num_learning_epochs: int = 4
+  """Passes over the rollout per iteration."""
+  num_mini_batches: int = 25
+  """Mini-batches per epoch; recurrent batches split the envs, so at most num_envs (clamped)."""
+  max_grad_norm: float = 0.5
+  """Gradient norm clip."""
+  use_clipped_value_loss: bool = True
+  """Clipped value loss as in PPO2."""
+  normalize_advantage_per_mini_batch: bool = False
+  """Normalize advantages per mini-batch instead of over the whole rollout."""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+  scene: str = "env1"
+  """Scene: a built-in name (env1, env2, env3, warehouse) or a path to an MJCF file (sets env.sim.scene)."""
+  num_envs: int | None = None
+  """Parallel robots (sets env.sim.num_worlds); None: 4096 on CUDA, 4 on CPU."""
+  variant: Literal["uncertainty", "exploratory"] = "uncertainty"
+  """'uncertainty' (U in observation and reward) or 'exploratory' (sets env.variant)."""
+  seed: int = 0
+  """Seeds the policy initialization, the sim (spawns, sensor noise) and the toy SLAM."""
+  device: str | None = None
+  """'cpu', 'cuda:0', ...; None picks CUDA when present (sets env.sim.device)."""
+  iterations: int = 500
+  """PPO iterations to run in this invocation (a resumed run adds them to the checkpoint's count)."""
+  steps_per_env: int = 512
+  """Rollout length per env per iteration."""
+  save_interval: int = 50
+  """Write model_<it>.pt every this many iterations (and always at the end)."""
+  log_root: str = "runs"
+  """Folder holding one sub-folder per run."""
+  run_name: str = ""
+  """Run folder name; empty: <date>_<time>_<scene>_<variant>."""
+  resume: str | None = None
+  """Continue from a checkpoint: a model_<it>.pt path, a run folder (its newest checkpoint), or 'latest'
+  (the newest checkpoint under log_root). The run continues in the checkpoint's folder."""
+  init_at_random_ep_len: bool = True
+  """Start the first episodes at random lengths so that time-outs do not all fall on one step."""
+  bench: int = 0
+  """If > 0: no training; run this many iterations and print env-steps/s per stage."""
+  env: EnvConfig = field(default_factory=EnvConfig)
+  """Environment (scene, num_worlds, seed, device and variant come from the fields above)."""
+  policy: PolicyConfig = field(default_factory=PolicyConfig)
+  """Actor-critic architecture."""
+  ppo: PPOConfig = field(default_factory=PPOConfig)
+  """PPO hyper-parameters."""
+
+
+def resolve(cfg: TrainConfig, device: str | None = None) -> TrainConfig:
+  """Fills the automatic choices (device, num_envs) and copies the top-level fields into ``env``."""
+  if device is None:
+    device = cfg.device
+  if device is None:
+    from aslam.sim import default_device
+
+    device = default_device()
+  num_envs = cfg.num_envs if cfg.num_envs is not None else (4096 if str(device).startswith("cuda") else 4)
+  if num_envs < 1:
+    raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+  sim = dataclasses.replace(cfg.env.sim, scene=cfg.scene, num_worlds=num_envs, seed=cfg.seed, device=device)
+  toy = dataclasses.replace(cfg.env.toy_slam, seed=cfg.seed)
+  env = dataclasses.replace(cfg.env, sim=sim, toy_slam=toy, variant=cfg.variant)
+  return dataclasses.replace(cfg, device=device, num_envs=num_envs, env=env)
+
+
+def rsl_rl_cfg(cfg: TrainConfig, privileged: bool) -> dict[str, Any]:
+  """The rsl-rl 5.x ``train_cfg`` dict for a resolved ``cfg``."""
+  p, o = cfg.policy, cfg.ppo
+  n = cfg.num_envs or 1
+  mini_batches = min(o.num_mini_batches, n)
+  common = {
+    "hidden_dims": list(p.hidden_dims),
+    "activation": p.activation,
+    "obs_normalization": p.obs_normalization,
+  }
+  rnn = {"rnn_type": p.rnn_type, "rnn_hidden_dim": p.rnn_hidden_dim, "rnn_num_layers": p.rnn_num_layers}
+  actor = {
+    "class_name": "RNNModel",
+    **common,
+    **rnn,
+    "distribution_cfg": {"class_name": "GaussianDistribution", "init_std": p.init_std, "std_type": "scalar"},
+  }
+  critic = {"class_name": "RNNModel", **common, **rnn} if p.critic_recurrent else {"class_name": "MLPModel", **common}
+  return {
+    "num_steps_per_env": cfg.steps_per_env,
+    "save_interval": cfg.save_interval,
+    "obs_groups": {"actor": ["policy"], "critic": ["policy", "privileged"] if privileged else ["policy"]},
+    "check_for_nan": True,
+    "logger": "tensorboard",
+    "run_name": cfg.run_name,
+    "algorithm": {
+      "class_name": "PPO",
+      "learning_rate": o.learning_rate,
+      "schedule": o.schedule,
+      "desired_kl": o.desired_kl,
+      "gamma": o.gamma,
+      "lam": o.lam,
+      "clip_param": o.clip_param,
+      "entropy_coef": o.entropy_coef,
+      "value_loss_coef": o.value_loss_coef,
+      "num_learning_epochs": o.num_learning_epochs,
+      "num_mini_batches": mini_batches,
+      "max_grad_norm": o.max_grad_norm,
+      "use_clipped_value_loss": o.use_clipped_value_loss,
+      "normalize_advantage_per_mini_batch": o.normalize_advantage_per_mini_batch,
+    },
+    "actor": actor,
+    "critic": critic,
+  }
+
+
+def to_dict(obj: Any) -> Any:
+  """A JSON-ready dict of a (nested) dataclass."""
+  return dataclasses.asdict(obj)
+
+
+def from_dict(cls: type, data: dict[str, Any]) -> Any:
+  """Rebuilds a (nested, frozen) dataclass from ``to_dict`` output; lists become tuples, unknown keys are refused."""
+  hints = typing.get_type_hints(cls)
+  names = {f.name for f in dataclasses.fields(cls)}
+  unknown = set(data) - names
+  if unknown:
+    raise ValueError(f"{cls.__name__}: unknown fields {sorted(unknown)}")
+  kwargs = {}
+  for name, value in data.items():
+    t = hints[name]
+    if dataclasses.is_dataclass(t) and isinstance(value, dict):
+      kwargs[name] = from_dict(t, value)
+    elif isinstance(value, list):
+      kwargs[name] = tuple(tuple(v) if isinstance(v, list) else v for v in value)
+    else:
+      kwargs[name] = value
+  return cls(**kwargs)

@@ -1,0 +1,152 @@
+"""``aslam export``: the recurrent actor as ONNX and TorchScript, hidden state explicit.
+
+The exported module computes, for a batch of B observations and the GRU state:
+
+    x      = (obs - mean) / (sd + eps)              (the training-time observation normalizer)
+    y, h'  = GRU(x, h)                              (one step)
+    a      = MLP(y)                                 (the Gaussian mean: deterministic action)
+    cmd    = [v_max / 2 * (1 + s(a0)), w_max * s(a1)],  s = tanh or clip(., -1, 1) as in training
+
+inputs ``obs`` (B, obs_dim) float32 and ``h_in`` (layers, B, hidden); outputs ``cmd`` (B, 2) =
+(v m/s, w rad/s) ready for the robot, ``actions`` (B, 2) the raw actions and ``h_out``. Start
+an episode with h_in = 0 and feed h_out back. ``policy.json`` beside the files records the
+observation layout, sizes and the action mapping.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import warnings
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn as nn
+from rsl_rl.utils import resolve_class
+from tensordict import TensorDict
+
+from aslam.env.config import ActionConfig
+from aslam.rl.config import TrainConfig, from_dict, rsl_rl_cfg
+from aslam.rl.runner import find_checkpoint
+
+__all__ = ["ExportedActor", "load_policy", "export"]
+
+
+class ExportedActor(nn.Module):
+  """Normalizer + GRU + MLP + action mapping of an rsl-rl ``RNNModel`` actor (see the module docstring)."""
+
+  def __init__(self, actor: nn.Module, action: ActionConfig):
+    super().__init__()
+    rnn = actor.rnn.rnn
+    if not isinstance(rnn, nn.GRU):
+      raise NotImplementedError(f"export supports GRU actors, got {type(rnn).__name__}")
+    self.obs_normalizer = copy.deepcopy(actor.obs_normalizer).cpu()
+    self.rnn = copy.deepcopy(rnn).cpu()
+    self.mlp = copy.deepcopy(actor.mlp).cpu()
+    self.mean = actor.distribution.as_deterministic_output_module() if actor.distribution is not None else nn.Identity()
+    self.use_tanh = action.mode == "tanh"
+    self.v_half = 0.5 * float(action.v_max)
+    self.w_max = float(action.w_max)
+    self.obs_dim = int(actor.obs_dim)
+    self.hidden_size = int(rnn.hidden_size)
+    self.num_layers = int(rnn.num_layers)
+
+  def forward(self, obs: torch.Tensor, h_in: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(obs (B, D), h_in (L, B, H)) -> (cmd (B, 2), actions (B, 2), h_out (L, B, H))."""
+    x = self.obs_normalizer(obs)
+    y, h_out = self.rnn(x.unsqueeze(0), h_in)
+    a = self.mean(self.mlp(y.squeeze(0)))
+    s = torch.tanh(a) if self.use_tanh else torch.clamp(a, -1.0, 1.0)
+    cmd = torch.stack([self.v_half * (1.0 + s[:, 0]), self.w_max * s[:, 1]], dim=-1)
+    return cmd, a, h_out
+
+  def initial_state(self, batch: int = 1) -> torch.Tensor:
+    """The zero GRU state of an episode start."""
+    return torch.zeros(self.num_layers, batch, self.hidden_size)
+
+
+def load_policy(checkpoint: str | Path, device: str | torch.device = "cpu") -> tuple[nn.Module, TrainConfig, dict[str, Any]]:
+  """The actor (an rsl-rl RNNModel in eval mode), the run's TrainConfig and the checkpoint infos."""
+  path = find_checkpoint(str(checkpoint))
+  data = torch.load(path, map_location=device, weights_only=False)
+  infos = data.get("infos") or {}
+  if "config" not in infos or "obs_dims" not in infos:
+    raise ValueError(f"{path} is not an aslam checkpoint (no config / obs_dims in its infos)")
+  cfg = from_dict(TrainConfig, infos["config"])
+  dims = infos["obs_dims"]
+  obs = TensorDict({k: torch.zeros(1, d, device=device) for k, d in dims.items()}, batch_size=[1], device=device)
+  tcfg = rsl_rl_cfg(cfg, privileged="privileged" in dims)
+  actor_class, actor_cfg = resolve_class(tcfg["actor"])
+  actor = actor_class(obs, tcfg["obs_groups"], "actor", 2, **actor_cfg).to(device)
+  actor.load_state_dict(data["actor_state_dict"])
+  actor.eval()
+  return actor, cfg, infos
+
+
+def export(
+  checkpoint: Path,
+  out_dir: Path | None = None,
+  onnx: bool = True,
+  torchscript: bool = True,
+  opset: int = 17,
+) -> dict[str, str]:
+  """Export a checkpoint's actor (normalizer, GRU, MLP, action mapping) to ONNX and TorchScript.
+
+  Args:
+    checkpoint: a model_<it>.pt, a run folder (its newest checkpoint) or 'latest'.
+    out_dir: output folder; default: <checkpoint folder>/exported.
+    onnx: write policy.onnx (dynamic batch).
+    torchscript: write policy.ts.pt (torch.jit.script).
+    opset: ONNX opset version.
+  """
+  path = find_checkpoint(str(checkpoint))
+  actor, cfg, infos = load_policy(path)
+  model = ExportedActor(actor, cfg.env.action).eval()
+  out = Path(out_dir) if out_dir is not None else path.parent / "exported"
+  out.mkdir(parents=True, exist_ok=True)
+  written: dict[str, str] = {}
+  obs, h = torch.zeros(1, model.obs_dim), model.initial_state(1)
+  if onnx:
+    f = out / "policy.onnx"
+    tmp = f.with_name(f".{f.name}.tmp")
+    with warnings.catch_warnings():
+      # rsl-rl/torch warn about GRU batch sizes unless h0 is an input: here it is
+      warnings.simplefilter("ignore")
+      torch.onnx.export(
+        model,
+        (obs, h),
+        str(tmp),
+        input_names=["obs", "h_in"],
+        output_names=["cmd", "actions", "h_out"],
+        dynamic_axes={"obs": {0: "batch"}, "h_in": {1: "batch"}, "cmd": {0: "batch"}, "actions": {0: "batch"}, "h_out": {1: "batch"}},
+        opset_version=opset,
+        dynamo=False,
+      )
+    tmp.replace(f)
+    written["onnx"] = str(f)
+  if torchscript:
+    f = out / "policy.ts.pt"
+    tmp = f.with_name(f".{f.name}.tmp")
+    torch.jit.script(model).save(str(tmp))
+    tmp.replace(f)
+    written["torchscript"] = str(f)
+  n_beams = cfg.env.sim.lidar.n_beams
+  layout = [f"range_{i}" for i in range(n_beams)] + ["yaw"] + (["U"] if cfg.env.variant == "uncertainty" else [])
+  meta = {
+    "checkpoint": str(path),
+    "variant": cfg.env.variant,
+    "obs_dim": model.obs_dim,
+    "obs_layout": layout,
+    "hidden": {"layers": model.num_layers, "size": model.hidden_size},
+    "inputs": {"obs": ["batch", model.obs_dim], "h_in": [model.num_layers, "batch", model.hidden_size]},
+    "outputs": {"cmd": ["batch", 2], "actions": ["batch", 2], "h_out": [model.num_layers, "batch", model.hidden_size]},
+    "action_mapping": {"mode": cfg.env.action.mode, "v_max": cfg.env.action.v_max, "w_max": cfg.env.action.w_max},
+    "lidar": {"n_beams": n_beams, "fov": cfg.env.sim.lidar.fov, "min_range": cfg.env.sim.lidar.min_range, "max_range": cfg.env.sim.lidar.max_range},
+    "uncertainty": infos["config"]["env"]["uncertainty"],
+  }
+  (out / "policy.json").write_text(json.dumps(meta, indent=2))
+  written["meta"] = str(out / "policy.json")
+  for k, v in written.items():
+    print(f"{k}: {v}")
+  return written

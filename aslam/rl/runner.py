@@ -1,0 +1,243 @@
+"""AslamRunner: rsl-rl's OnPolicyRunner with aslam's loop, logging and checkpoints.
+
+Differences from ``rsl_rl.runners.OnPolicyRunner.learn`` (same PPO, storage and models):
+- no host sync per step: per-step logs are summed on the device, episode statistics come from
+  ``ActiveSlamEnv.consume_episode_stats`` and NaN checks run once per iteration on the rollout;
+- iteration numbers count completed iterations: ``model_<k>.pt`` holds the policy after k
+  iterations and resuming from it continues with iteration k + 1;
+- checkpoints are written to a temporary file and renamed (never half-written) and carry the
+  resolved configuration and observation sizes (``infos``), so play/export need nothing else;
+- one progress line per iteration with env-steps/s and ETA; optional per-stage timing.
+"""
+
+from __future__ import annotations
+
+import datetime
+import os
+import re
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import torch
+from rsl_rl.runners import OnPolicyRunner
+
+__all__ = ["AslamRunner", "atomic_torch_save", "find_checkpoint", "checkpoint_iteration"]
+
+_CKPT = re.compile(r"^model_(\d+)\.pt$")
+
+
+def atomic_torch_save(obj: dict, path: str | Path) -> None:
+  """torch.save to ``path`` through a temporary file in the same folder and a rename."""
+  path = Path(path)
+  tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+  torch.save(obj, tmp)
+  os.replace(tmp, path)
+
+
+def checkpoint_iteration(path: str | Path) -> int:
+  """k of a ``model_<k>.pt`` file name (-1 if the name does not match)."""
+  m = _CKPT.match(Path(path).name)
+  return int(m.group(1)) if m else -1
+
+
+def find_checkpoint(spec: str, log_root: str | Path = "runs") -> Path:
+  """The checkpoint named by ``spec``: a model_<k>.pt file, a run folder (its highest k) or 'latest'
+  (the highest k of the most recently modified run folder under ``log_root``).
+
+  Raises FileNotFoundError naming the path that was looked at.
+  """
+
+  def newest_in(folder: Path) -> Path | None:
+    ckpts = [p for p in folder.glob("model_*.pt") if checkpoint_iteration(p) >= 0]
+    return max(ckpts, key=checkpoint_iteration) if ckpts else None
+
+  if spec == "latest":
+    root = Path(log_root)
+    runs = [d for d in root.iterdir() if d.is_dir() and newest_in(d) is not None] if root.is_dir() else []
+    if not runs:
+      raise FileNotFoundError(f"--resume latest: no run folder with a model_<it>.pt checkpoint under {root.resolve()}")
+    return newest_in(max(runs, key=lambda d: newest_in(d).stat().st_mtime))  # type: ignore[union-attr]
+  path = Path(spec)
+  if path.is_dir():
+    found = newest_in(path)
+    if found is None:
+      raise FileNotFoundError(f"no model_<it>.pt checkpoint in {path.resolve()}")
+    return found
+  if not path.is_file():
+    raise FileNotFoundError(f"checkpoint not found: {path.resolve()}")
+  return path
+
+
+def _sync(device: torch.device | str) -> None:
+  if torch.device(device).type == "cuda":
+    torch.cuda.synchronize(device)
+
+
+class AslamRunner(OnPolicyRunner):
+  """OnPolicyRunner with the loop described in the module docstring.
+
+  Args:
+    env: an ``ActiveSlamEnv`` (any VecEnv works; episode statistics need ``consume_episode_stats``).
+    train_cfg: the rsl-rl train_cfg dict (``aslam.rl.config.rsl_rl_cfg``).
+    log_dir: run folder (tensorboard events and checkpoints); None writes nothing.
+    device: torch device of the learner.
+    infos: stored in every checkpoint (the resolved configuration, observation sizes).
+    progress: called with each iteration's progress line (default: print).
+  """
+
+  def __init__(
+    self, env, train_cfg: dict, log_dir: str | None = None, device: str = "cpu", infos: dict | None = None, progress: Callable[[str], None] = print
+  ):
+    super().__init__(env, train_cfg, log_dir=log_dir, device=device)
+    self.infos = infos or {}
+    self.progress = progress
+    self.last_stats: dict[str, float] = {}
+    """The last iteration's logged scalars (tensorboard tag -> value)."""
+    self.timings: dict[str, float] = {}
+    """With ``learn(profile=True)``: seconds per stage summed over the iterations of the call."""
+
+  # --- the loop -----------------------------------------------------------------------------
+
+  def learn(self, num_learning_iterations: int, init_at_random_ep_len: bool = False, profile: bool = False) -> None:
+    """Runs ``num_learning_iterations`` PPO iterations after the completed ones.
+
+    With ``profile`` the device is synchronized around each stage of every step (slower) and
+    ``timings`` gets seconds for 'env' (sim + SLAM + reward + resets), 'policy' (action sampling
+    and storage) and 'update' (returns + PPO epochs).
+    """
+    env, alg, cfg = self.env, self.alg, self.cfg
+    if init_at_random_ep_len:
+      env.episode_length_buf.copy_(torch.randint_like(env.episode_length_buf, high=int(env.max_episode_length)))
+    obs = env.get_observations().to(self.device)
+    alg.train_mode()
+    if self.logger.writer is None and self.logger.log_dir is not None:
+      self.logger.init_logging_writer()
+    writer = self.logger.writer
+    steps = cfg["num_steps_per_env"]
+    start_it = self.current_learning_iteration
+    total_it = start_it + num_learning_iterations
+    self.timings = {"env": 0.0, "policy": 0.0, "update": 0.0}
+    elapsed = 0.0
+    saved_at = -1
+    for it in range(start_it, total_it):
+      t0 = time.perf_counter()
+      log_sum: torch.Tensor | None = None
+      log_keys: list[str] = []
+      with torch.inference_mode():
+        rew_sum = torch.zeros((), device=self.device)
+        for _ in range(steps):
+          ta = time.perf_counter()
+          actions = alg.act(obs)
+          if profile:
+            _sync(self.device)
+          tb = time.perf_counter()
+          obs, rewards, dones, extras = env.step(actions.to(env.device))
+          if profile:
+            _sync(self.device)
+          tc = time.perf_counter()
+          obs, rewards, dones = obs.to(self.device), rewards.to(self.device), dones.to(self.device)
+          alg.process_env_step(obs, rewards, dones, extras)
+          rew_sum += rewards.mean()
+          log = extras.get("log")
+          if log:
+            vals = torch.stack([torch.as_tensor(v, device=self.device, dtype=torch.float32).reshape(()) for v in log.values()])
+            if log_sum is None:
+              log_keys, log_sum = list(log.keys()), torch.zeros_like(vals)
+            log_sum += vals
+          if profile:
+            _sync(self.device)
+            td = time.perf_counter()
+            self.timings["policy"] += (tb - ta) + (td - tc)
+            self.timings["env"] += tc - tb
+        alg.compute_returns(obs)
+      if cfg.get("check_for_nan", True):
+        self._check_rollout()
+      _sync(self.device)
+      t1 = time.perf_counter()
+      loss_dict = alg.update()
+      _sync(self.device)
+      t2 = time.perf_counter()
+      if profile:
+        self.timings["update"] += t2 - t1
+      self.current_learning_iteration = it + 1
+      collect, learn = t1 - t0, t2 - t1
+      elapsed += collect + learn
+      ep = env.consume_episode_stats() if hasattr(env, "consume_episode_stats") else {}
+      step_logs = dict(zip(log_keys, (log_sum / steps).tolist())) if log_sum is not None else {}
+      scalars = self._scalars(loss_dict, ep, step_logs, float(rew_sum) / steps, collect, learn)
+      self.last_stats = scalars
+      if writer is not None:
+        for k, v in scalars.items():
+          writer.add_scalar(k, v, it + 1)
+      done_it = it + 1 - start_it
+      eta = elapsed / done_it * (total_it - it - 1)
+      self.progress(self._line(it + 1, total_it, scalars, eta))
+      if writer is not None and (it + 1) % cfg["save_interval"] == 0:
+        self.save(os.path.join(self.logger.log_dir, f"model_{it + 1}.pt"))
+        saved_at = it + 1
+    if writer is not None:
+      if saved_at != self.current_learning_iteration:
+        self.save(os.path.join(self.logger.log_dir, f"model_{self.current_learning_iteration}.pt"))
+      writer.flush()
+
+  def _check_rollout(self) -> None:
+    """One host sync: the rollout's observations and rewards must be finite."""
+    st = self.alg.storage
+    bad = [k for k, v in st.observations.items() if not torch.isfinite(v).all()]
+    if not torch.isfinite(st.rewards).all():
+      bad.append("rewards")
+    if bad:
+      raise ValueError(f"non-finite values in the rollout: {bad} (a bug in the environment's step or reset)")
+
+  def _scalars(self, loss: dict, ep: dict, step_logs: dict, mean_step_reward: float, collect: float, learn: float) -> dict[str, float]:
+    n = self.env.num_envs * self.cfg["num_steps_per_env"]
+    out = {f"Loss/{k}": float(v) for k, v in loss.items()}
+    out["Loss/learning_rate"] = float(self.alg.learning_rate)
+    out["Policy/mean_std"] = float(self.alg.get_policy().output_std.detach().mean())
+    out["Perf/env_steps_per_s"] = n / (collect + learn)
+    out["Perf/collect_steps_per_s"] = n / collect
+    out["Perf/collection_time"] = collect
+    out["Perf/learning_time"] = learn
+    out["Train/mean_step_reward"] = mean_step_reward
+    for k, v in step_logs.items():
+      out[k if "/" in k else f"Step/{k}"] = v
+    out["Episode/count"] = ep.get("episodes", 0.0)
+    if ep.get("episodes", 0.0) > 0:
+      for k, v in ep.items():
+        if k != "episodes":
+          out[f"Episode/{k}"] = v
+      out["Train/mean_reward"] = ep["return"]
+      out["Train/mean_episode_length"] = ep["length"]
+    return out
+
+  @staticmethod
+  def _line(it: int, total: int, s: dict[str, float], eta: float) -> str:
+    parts = [
+      f"[{it}/{total}]",
+      f"{s['Perf/env_steps_per_s']:,.0f} steps/s",
+      f"collect {s['Perf/collection_time']:.2f}s update {s['Perf/learning_time']:.2f}s",
+    ]
+    if "Episode/return" in s:
+      parts.append(f"return {s['Episode/return']:.1f} len {s['Episode/length']:.0f} cells {s['Episode/new_cells']:.1f}")
+      parts.append(f"ATE {s['Episode/ate']:.3f} col {100 * s['Episode/collision']:.0f}%")
+    else:
+      parts.append(f"step reward {s['Train/mean_step_reward']:.3f} (no episode ended)")
+    if "U/mean" in s:
+      parts.append(f"U {s['U/mean']:.2f}")
+    parts.append(f"ETA {datetime.timedelta(seconds=int(eta))}")
+    return " | ".join(parts)
+
+  # --- checkpoints ----------------------------------------------------------------------------
+
+  def save(self, path: str, infos: dict | None = None) -> None:
+    """Writes the models, optimizer, completed iteration count and ``infos`` atomically."""
+    saved = self.alg.save()
+    saved["iter"] = self.current_learning_iteration
+    saved["infos"] = infos if infos is not None else self.infos
+    atomic_torch_save(saved, path)
+    self.logger.save_model(path, self.current_learning_iteration)
+
+  def load(self, path: str, load_cfg: dict | None = None, strict: bool = True, map_location: str | None = None) -> dict:
+    """Loads a checkpoint written by ``save`` (iteration count included); returns its infos."""
+    return super().load(path, load_cfg=load_cfg, strict=strict, map_location=map_location or str(self.device))

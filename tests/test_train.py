@@ -28,7 +28,7 @@ def test_paper_defaults_reach_rsl_rl():
   assert (a["entropy_coef"], a["num_learning_epochs"], a["num_mini_batches"], a["max_grad_norm"]) == (0.005, 4, 25, 0.5)
   assert d["num_steps_per_env"] == 512 and cfg.iterations == 500
   act = d["actor"]
-  assert act["class_name"] == "RNNModel" and act["rnn_type"] == "gru" and act["rnn_hidden_dim"] == 256 and act["rnn_num_layers"] == 1
+  assert act["class_name"] == "aslam.rl.models:RNNModel" and act["rnn_type"] == "gru" and act["rnn_hidden_dim"] == 256 and act["rnn_num_layers"] == 1
   assert act["hidden_dims"] == [256, 256] and act["activation"] == "elu" and act["obs_normalization"]
   assert act["distribution_cfg"]["init_std"] == 0.1
   assert d["obs_groups"] == {"actor": ["policy"], "critic": ["policy"]}
@@ -38,6 +38,24 @@ def test_paper_defaults_reach_rsl_rl():
   assert from_dict(TrainConfig, json.loads(json.dumps(to_dict(cfg)))) == cfg
   # fewer envs than mini-batches: clamped (recurrent mini-batches split the envs)
   assert rsl_rl_cfg(dataclasses.replace(cfg, num_envs=4), privileged=False)["algorithm"]["num_mini_batches"] == 4
+
+
+def test_sync_free_hidden_reset_matches_rsl_rl():
+  from rsl_rl.models import RNNModel as Reference
+  from tensordict import TensorDict
+
+  from aslam.rl.models import RNNModel
+
+  obs = TensorDict({"policy": torch.randn(5, 7)}, batch_size=[5])
+  kw = dict(hidden_dims=[8], rnn_type="gru", rnn_hidden_dim=6)
+  ours, ref = RNNModel(obs, {"actor": ["policy"]}, "actor", 2, **kw), Reference(obs, {"actor": ["policy"]}, "actor", 2, **kw)
+  ref.load_state_dict(ours.state_dict())
+  with torch.inference_mode():
+    ours(obs), ref(obs)
+    dones = torch.tensor([0, 1, 0, 0, 1])
+    ours.reset(dones), ref.reset(dones)
+    assert torch.equal(ours.get_hidden_state(), ref.get_hidden_state())
+    assert (ours.get_hidden_state()[:, [1, 4]] == 0).all() and (ours.get_hidden_state()[:, 0] != 0).any()
 
 
 def test_two_iterations_checkpoint_then_resume(tmp_path: Path):

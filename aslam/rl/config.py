@@ -134,13 +134,14 @@ def rsl_rl_cfg(cfg: TrainConfig, privileged: bool) -> dict[str, Any]:
     "obs_normalization": p.obs_normalization,
   }
   rnn = {"rnn_type": p.rnn_type, "rnn_hidden_dim": p.rnn_hidden_dim, "rnn_num_layers": p.rnn_num_layers}
+  rnn_class = "aslam.rl.models:RNNModel"  # rsl-rl's RNNModel with a sync-free episode reset
   actor = {
-    "class_name": "RNNModel",
+    "class_name": rnn_class,
     **common,
     **rnn,
     "distribution_cfg": {"class_name": "GaussianDistribution", "init_std": p.init_std, "std_type": "scalar"},
   }
-  critic = {"class_name": "RNNModel", **common, **rnn} if p.critic_recurrent else {"class_name": "MLPModel", **common}
+  critic = {"class_name": rnn_class, **common, **rnn} if p.critic_recurrent else {"class_name": "MLPModel", **common}
   return {
     "num_steps_per_env": cfg.steps_per_env,
     "save_interval": cfg.save_interval,

@@ -74,8 +74,14 @@ class EpisodeNormalizer:
     self.hi = torch.full((num_envs,), float("-inf"), device=device)
 
   def reset(self, env_ids: torch.Tensor) -> None:
-    self.lo[env_ids] = float("inf")
-    self.hi[env_ids] = float("-inf")
+    """Restarts the normalization of ``env_ids`` (indices, or an (N,) boolean mask: no host sync)."""
+    env_ids = torch.as_tensor(env_ids, device=self.lo.device)
+    if env_ids.dtype == torch.bool:
+      self.lo.masked_fill_(env_ids, float("inf"))
+      self.hi.masked_fill_(env_ids, float("-inf"))
+    else:
+      self.lo[env_ids] = float("inf")
+      self.hi[env_ids] = float("-inf")
 
   def __call__(self, cov: torch.Tensor) -> torch.Tensor:
     ld = 3.0 * log_d_optimality(cov).to(self.lo.dtype)  # log det

@@ -274,6 +274,13 @@ class BatchSim:
     self._reset_pose_t[env_ids] = poses
     self._run(self._reset_graph, self._reset_impl)
 
+  def reset_masked(self, mask: torch.Tensor, poses: torch.Tensor) -> None:
+    """Resets the worlds where ``mask`` (N,) is nonzero to ``poses`` (N, 3) (rows of the other
+    worlds are ignored). No host synchronization: for auto-reset inside a training loop."""
+    self._reset_mask_t.copy_(torch.as_tensor(mask, device=self.torch_device).to(self._reset_mask_t.dtype))
+    self._reset_pose_t.copy_(torch.as_tensor(poses, dtype=torch.float32, device=self.torch_device))
+    self._run(self._reset_graph, self._reset_impl)
+
   def check(self) -> None:
     """Raises SimOverflowError if a buffer overflowed since the last check (one readback)."""
     self._steps_since_check = 0

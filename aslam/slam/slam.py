@@ -387,6 +387,12 @@ class WarpSlam:
     self._reset_pose_t[env_ids] = poses
     self._run(self._reset_graph, self._reset_impl)
 
+  def reset_masked(self, mask: torch.Tensor, poses: torch.Tensor) -> None:
+    """Resets the envs where ``mask`` (N,) is nonzero to ``poses`` (N, 3), without a host sync."""
+    self._reset_mask_t.copy_(torch.as_tensor(mask, device=self.torch_device).to(self._reset_mask_t.dtype))
+    self._reset_pose_t.copy_(torch.as_tensor(poses, dtype=torch.float32, device=self.torch_device))
+    self._run(self._reset_graph, self._reset_impl)
+
   def step(self, scans: torch.Tensor, odometry: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """One control step for every env; returns torch views (pose (N, 3), cov (N, 3, 3))."""
     self._ranges_t.copy_(torch.as_tensor(scans, device=self.torch_device))

@@ -147,8 +147,12 @@ def _clear_kernel(
   # Data out:
   stamps_out: wp.array2d(dtype=int),
 ):
-  e, s = wp.tid()
-  if mask[e]:
+  """One thread per (env, lane of 64): a masked-off env costs 64 reads, not one per slot (this runs
+  at every auto-reset with a mostly-false mask); lanes write interleaved slots (coalesced)."""
+  e, lane = wp.tid()
+  if not mask[e]:
+    return
+  for s in range(lane, stamps_out.shape[1], 64):
     stamps_out[e, s] = -1
 
 
@@ -263,7 +267,7 @@ class VisitedCells:
     self._mask.copy_(mask)
     self._pos.copy_(pos[:, :2])
     w = self._w
-    self._launch(_clear_kernel, (self.num_envs, self.capacity), [w["mask"]], [w["stamps"]])
+    self._launch(_clear_kernel, (self.num_envs, 64), [w["mask"]], [w["stamps"]])
     self._launch(
       _seed_kernel,
       self.num_envs,

@@ -117,6 +117,10 @@ def integrate_kernel(
 
 @wp.kernel
 def clear_map_kernel(mask_in: wp.array[int], logodds_out: wp.array3d[float]):
-  e, i, j = wp.tid()
-  if mask_in[e] != 0:
+  """One thread per (env, row): a masked-off env costs one read per row, not per cell (this
+  runs at every auto-reset with a mostly-zero mask)."""
+  e, i = wp.tid()
+  if mask_in[e] == 0:
+    return
+  for j in range(logodds_out.shape[2]):
     logodds_out[e, i, j] = 0.0

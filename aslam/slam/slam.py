@@ -363,7 +363,7 @@ class WarpSlam:
     self._integrate()
 
   def _reset_impl(self) -> None:
-    h, w = self.cfg.grid_size
+    h = self.cfg.grid_size[0]
     wp.launch(
       W.reset_window_kernel,
       dim=self.num_envs,
@@ -371,7 +371,7 @@ class WarpSlam:
       outputs=[self.count, self.win_pose, self.prior_mean, self.prior_info, self.prior_grad, self.meas_ok, self.cov64],
     )
     wp.launch(W.reset_aux_kernel, dim=self.num_envs, inputs=[self._reset_mask], outputs=[self.map_ready, self._degenerate, self._quality])
-    wp.launch(G.clear_map_kernel, dim=(self.num_envs, h, w), inputs=[self._reset_mask], outputs=[self._logodds])
+    wp.launch(G.clear_map_kernel, dim=(self.num_envs, h), inputs=[self._reset_mask], outputs=[self._logodds])
     self._outputs()
 
   # --- public API ---------------------------------------------------------------------------

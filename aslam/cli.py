@@ -13,6 +13,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
   "train": ("aslam.rl.train", "train", "Train an Active-SLAM policy (PPO + GRU, rsl-rl); checkpoints and tensorboard in runs/<name>/."),
   "play": ("aslam.rl.play", "play", "Roll out a checkpoint: PNG of the SLAM map with true and estimated trajectories; optional viewer / MP4."),
   "export": ("aslam.rl.export", "export", "Export a checkpoint's recurrent actor to ONNX and TorchScript (hidden state as input/output)."),
+  "usd2mjcf": ("aslam.usd.cli", "usd2mjcf", "USD scene -> MJCF (+ mesh assets)."),
 }
 
 

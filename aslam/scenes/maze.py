@@ -76,6 +76,23 @@ def _num_list(obj, n: int, what: str) -> tuple[float, ...]:
   return vals
 
 
+def _num(obj, what: str) -> float:
+  try:
+    val = float(obj)
+  except (TypeError, ValueError):
+    raise LayoutError(f"{what}: expected a number, got {obj!r}") from None
+  if not math.isfinite(val):
+    raise LayoutError(f"{what}: non-finite value {obj!r}")
+  return val
+
+
+def _list_entry(scene: dict, key: str, name: str) -> list:
+  val = scene.get(key, [])
+  if not isinstance(val, list):
+    raise LayoutError(f"{name}.{key}: expected a list, got {val!r}")
+  return val
+
+
 def load_layouts(path: str | Path) -> dict[str, MazeLayout]:
   """Reads every scene of a layout file. Raises LayoutError naming the bad entry."""
   path = Path(path)
@@ -91,36 +108,38 @@ def load_layouts(path: str | Path) -> dict[str, MazeLayout]:
     if key not in raw:
       raise LayoutError(f"{path}: missing '{key}'")
   arena = _num_list(raw["arena"], 2, f"{path}: arena")
-  border = float(raw["border_thickness"])
-  height = float(raw["wall_height"])
+  border = _num(raw["border_thickness"], f"{path}: border_thickness")
+  height = _num(raw["wall_height"], f"{path}: wall_height")
   if min(arena) <= 2 * border or border < 0 or height <= 0:
     raise LayoutError(f"{path}: arena {arena}, border {border}, wall height {height} make no room")
   layouts = {}
   for name, scene in raw.items():
     if not (isinstance(scene, dict) and "rects" in scene):
       continue
-    rects = [_num_list(r, 4, f"{name}.rects[{i}]") for i, r in enumerate(scene["rects"])]
+    rects = [_num_list(r, 4, f"{name}.rects[{i}]") for i, r in enumerate(_list_entry(scene, "rects", name))]
     for i, r in enumerate(rects):
       if r[2] <= 0 or r[3] <= 0:
         raise LayoutError(f"{name}.rects[{i}]: width and height must be positive, got {r}")
-    tris = [_num_list(t, 6, f"{name}.tris[{i}]") for i, t in enumerate(scene.get("tris", []))]
+    tris = [_num_list(t, 6, f"{name}.tris[{i}]") for i, t in enumerate(_list_entry(scene, "tris", name))]
     for i, t in enumerate(tris):
       if abs(_signed_area(np.array(t).reshape(3, 2))) < 1e-6:
         raise LayoutError(f"{name}.tris[{i}]: degenerate triangle {t}")
     rough = None
     if scene.get("rough_walls"):
       rw = scene["rough_walls"]
+      if not isinstance(rw, dict):
+        raise LayoutError(f"{name}.rough_walls: expected an object, got {rw!r}")
       rough = RoughWalls(
-        depth=float(rw.get("bump_depth", 0.1)),
-        length=float(rw.get("bump_length", 0.1)),
-        probability=float(rw.get("bump_probability", 0.35)),
-        seed=int(rw.get("seed", 0)),
+        depth=_num(rw.get("bump_depth", 0.1), f"{name}.rough_walls.bump_depth"),
+        length=_num(rw.get("bump_length", 0.1), f"{name}.rough_walls.bump_length"),
+        probability=_num(rw.get("bump_probability", 0.35), f"{name}.rough_walls.bump_probability"),
+        seed=int(_num(rw.get("seed", 0), f"{name}.rough_walls.seed")),
       )
       if rough.depth <= 0 or rough.length <= 0 or not 0 <= rough.probability <= 1:
         raise LayoutError(f"{name}.rough_walls: bad values {rw}")
     spawn = None
     if "spawn_regions" in scene:
-      spawn = [_num_list(s, 4, f"{name}.spawn_regions[{i}]") for i, s in enumerate(scene["spawn_regions"])]
+      spawn = [_num_list(s, 4, f"{name}.spawn_regions[{i}]") for i, s in enumerate(_list_entry(scene, "spawn_regions", name))]
     layouts[name] = MazeLayout(name, arena, border, height, rects, tris, rough, spawn)
   if not layouts:
     raise LayoutError(f"{path}: no scene (an object with 'rects') found")

@@ -81,11 +81,11 @@ def bench_sim(sizes, scene: str, device: str, variants: list[str], reps: int) ->
   from aslam.sim import BatchSim, SimConfig
 
   presets = {
-    "5 substeps, mesh lidar": {},
+    "5 substeps, mesh lidar": {"substeps": 5},
     "2 substeps, mesh lidar": {"substeps": 2},
-    "5 substeps, mjwarp rays + bvh": {"lidar": LidarConfig(backend="mjwarp", mjwarp_bvh=True)},
-    "5 substeps, mjwarp rays, no bvh": {"lidar": LidarConfig(backend="mjwarp", mjwarp_bvh=False)},
-    "5 substeps, sap_tile broadphase": {"broadphase": "sap_tile"},
+    "5 substeps, mjwarp rays + bvh": {"substeps": 5, "lidar": LidarConfig(backend="mjwarp", mjwarp_bvh=True)},
+    "5 substeps, mjwarp rays, no bvh": {"substeps": 5, "lidar": LidarConfig(backend="mjwarp", mjwarp_bvh=False)},
+    "5 substeps, sap_tile broadphase": {"substeps": 5, "broadphase": "sap_tile"},
   }
   rows = []
   for n in sizes:

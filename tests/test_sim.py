@@ -214,10 +214,17 @@ def test_odometry_composes_to_pose(sim):
 # --- walls --------------------------------------------------------------------------------------
 
 
-def test_wall_collision_never_passes_through(room, device):
+@pytest.mark.parametrize("substeps", [5, 2])
+def test_wall_collision_never_passes_through(room, device, substeps):
   """Driving into walls and a corner: the footprint's penetration stays under 2 cm at every step,
-  the collision flag is 0 while clear and 1 while touching."""
-  sim = BatchSim(SimConfig(scene=str(room), num_worlds=4, device=device, spawn_candidates=64))
+  the collision flag is 0 while clear and 1 while touching. With 2 substeps a robot can touch a
+  wall at the first substep and bounce clear by the second (the flag then rightly says 1), so
+  'clear' must hold before the step by more than one step of travel (0.5 m/s x 0.1 s)."""
+  sim = BatchSim(SimConfig(scene=str(room), num_worlds=4, device=device, spawn_candidates=64, substeps=substeps))
+  margin_before = 0.005 if substeps == 5 else 0.055
+  # deepest penetration: what one substep travels at the wheel-speed limit (0.495 m/s x 0.05 s with
+  # 2 substeps), measured 0.7 cm / 2.4 cm; walls are at least 0.1 m thick
+  max_pen = 0.02 if substeps == 5 else 0.03
   poses = np.array([[0.0, 1.0, math.pi / 2], [1.0, 0.9, math.pi / 3], [1.5, 0.0, 0.0], [-1.5, -1.0, -3 * math.pi / 4]])
   v = np.array([0.4, 0.4, 1.0, 0.4])  # world 2 at the wheel limit (0.495 m/s)
   sim.reset(torch.arange(4), t32(poses))
@@ -233,9 +240,9 @@ def test_wall_collision_never_passes_through(room, device):
     sim.step(t32(v), 0.0)
     after = gap(sim.pose.numpy())
     col = sim.collided.numpy().astype(bool)
-    assert after.min() > -0.02, f"penetration {-after.min():.4f} m"
-    assert sim.penetration.numpy().max() < 0.02
-    clear = (before > 0.005) & (after > 0.005)
+    assert after.min() > -max_pen, f"penetration {-after.min():.4f} m"
+    assert sim.penetration.numpy().max() < max_pen
+    clear = (before > margin_before) & (after > 0.005)
     assert not col[clear].any(), "collision flagged while clear of every wall"
     assert col[after < 0].all(), "overlapping a wall without the collision flag"
     touched |= col

@@ -48,8 +48,10 @@ class SimConfig:
   """Seeds spawn sampling, lidar noise and odometry noise."""
   control_dt: float = 0.1
   """Control period (s)."""
-  substeps: int = 5
-  """Physics steps per control step (timestep = control_dt / substeps)."""
+  substeps: int = 2
+  """Physics steps per control step (timestep = control_dt / substeps). 2 (0.05 s) tracks (v, w) as
+  well as 5 (docs/robot.md) at 2.1x the speed; 5 halves the wall penetration of a 0.4 m/s crash
+  (0.7 vs 1.9 cm) for contact studies (docs/benchmarks.md)."""
   wheel_radius: float = 0.033
   wheel_separation: float = 0.160
   max_wheel_speed: float = 15.0
@@ -197,15 +199,23 @@ class BatchSim:
     )
     wp.launch(K.clear_step_kernel, dim=n, outputs=[self._collided, self._depth])
     for _ in range(cfg.substeps):
-      mjw.step(m, d)
-      wp.launch(
-        K.contact_kernel,
-        dim=d.naconmax,
-        inputs=[d.naconmax, self._robot_geom, d.nacon, d.contact.geom, d.contact.worldid, d.contact.dist],
-        outputs=[self._collided, self._depth],
-      )
-      wp.launch(K.overflow_kernel, dim=n, inputs=[d.naconmax, d.njmax, d.nacon, d.nefc], outputs=[self._overflow])
+      mjw.step(m, d)  # collision detection at the start of the substep, then integration
+      self._check_contacts()
+    # contacts at the final pose too, so a penetration made by the last substep is flagged now
+    mjw.kinematics(m, d)
+    mjw.collision(m, d)
+    self._check_contacts()
     self._readout()
+
+  def _check_contacts(self) -> None:
+    d = self.d
+    wp.launch(
+      K.contact_kernel,
+      dim=d.naconmax,
+      inputs=[d.naconmax, self._robot_geom, d.nacon, d.contact.geom, d.contact.worldid, d.contact.dist],
+      outputs=[self._collided, self._depth],
+    )
+    wp.launch(K.overflow_kernel, dim=self.nworld, inputs=[d.naconmax, d.njmax, d.nacon, d.nefc], outputs=[self._overflow])
 
   def _readout(self) -> None:
     cfg = self.cfg

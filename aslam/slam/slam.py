@@ -62,7 +62,10 @@ class SlamConfig:
   refine_levels: int = 2
   """Fine levels of 3 x 3 x 3 candidates, each at a third of the previous step."""
   beam_stride: int = 2
-  """The matcher uses every stride-th beam (the map uses all)."""
+  """The fine levels of the matcher use every stride-th beam (the map uses all)."""
+  coarse_beam_stride: int = 4
+  """The coarse level uses every stride-th beam: it only has to find the basin of the best pose,
+  which the fine levels then refine with ``beam_stride`` (docs/slam.md: same ATE, half the cost)."""
   temperature: float = 0.05
   """Spread-covariance temperature, in normalized score units."""
   margin_ref: float = 0.1
@@ -181,7 +184,7 @@ class WarpSlam:
       raise ValueError(f"SLAM mode must be 'anchor' or 'marginalize', got {cfg.mode!r}")
     if cfg.window < 2:
       raise ValueError(f"SLAM window must hold at least 2 poses, got {cfg.window}")
-    if cfg.steps_xy < 1 or cfg.steps_th < 1 or cfg.beam_stride < 1 or cfg.gn_iterations < 1:
+    if cfg.steps_xy < 1 or cfg.steps_th < 1 or cfg.beam_stride < 1 or cfg.coarse_beam_stride < 1 or cfg.gn_iterations < 1:
       raise ValueError("SLAM search steps, beam stride and Gauss-Newton iterations must be >= 1")
     wp.init()
     from aslam.sim import default_device
@@ -301,10 +304,11 @@ class WarpSlam:
     origin = wp.vec2(*self.grid_origin)
     inv_res = 1.0 / cfg.resolution
     common = [self.angles, self.mount, cfg.beam_stride, self.min_range, self.max_range, origin, inv_res]
+    coarse = [self.angles, self.mount, cfg.coarse_beam_stride, self.min_range, self.max_range, origin, inv_res]
     wp.launch(W.newest_pose_kernel, dim=n, inputs=[self.count, self.win_pose], outputs=[self.newest])
     wp.launch(M.count_beams_kernel, dim=n, inputs=[cfg.beam_stride, self.min_range, self.max_range, self._ranges], outputs=[self.used])
     step = wp.vec3(*self.coarse_step)
-    wp.launch(M.coarse_scores_kernel, dim=(n, self.ncand), inputs=[*common, self.dims, step, self._logodds, self._ranges, self.newest], outputs=[self.scores])
+    wp.launch(M.coarse_scores_kernel, dim=(n, self.ncand), inputs=[*coarse, self.dims, step, self._logodds, self._ranges, self.newest], outputs=[self.scores])
     wp.launch(M.coarse_select_kernel, dim=n, inputs=[self.dims, step, cfg.temperature, self.scores, self.newest], outputs=[self.best, self.stats, self.spread])
     fine = list(self.coarse_step)
     for _ in range(cfg.refine_levels):

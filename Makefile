@@ -21,7 +21,7 @@ demo: $(STAMP)
 	$(VENV)/bin/aslam demo --out results/demo
 
 test: $(STAMP)
-	$(PY) -m pytest -q -x tests
+	$(PY) -m pytest -q tests
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check aslam tools tests

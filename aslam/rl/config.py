@@ -98,6 +98,9 @@ class TrainConfig:
   """Start the first episodes at random lengths so that time-outs do not all fall on one step."""
   bench: int = 0
   """If > 0: no training; run this many iterations and print env-steps/s per stage."""
+  distributed: bool = False
+  """Multi-GPU training under torchrun (aslam.rl.distributed): one rank per GPU, each with its own
+  num_envs worlds, seeds offset by 1000 * rank; rank 0 logs and checkpoints."""
   env: EnvConfig = field(default_factory=EnvConfig)
   """Environment (scene, num_worlds, seed, device and variant come from the fields above)."""
   policy: PolicyConfig = field(default_factory=PolicyConfig)
@@ -110,6 +113,13 @@ def resolve(cfg: TrainConfig, device: str | None = None) -> TrainConfig:
   """Fills the automatic choices (device, num_envs) and copies the top-level fields into ``env``."""
   if device is None:
     device = cfg.device
+  seed = cfg.seed
+  if cfg.distributed:
+    from aslam.rl.distributed import SEED_STRIDE, dist_info, rank_device
+
+    info = dist_info()
+    device = rank_device(info, device)
+    seed = cfg.seed + SEED_STRIDE * info.rank
   if device is None:
     from aslam.sim import default_device
 
@@ -117,8 +127,8 @@ def resolve(cfg: TrainConfig, device: str | None = None) -> TrainConfig:
   num_envs = cfg.num_envs if cfg.num_envs is not None else (4096 if str(device).startswith("cuda") else 4)
   if num_envs < 1:
     raise ValueError(f"num_envs must be >= 1, got {num_envs}")
-  sim = dataclasses.replace(cfg.env.sim, scene=cfg.scene, num_worlds=num_envs, seed=cfg.seed, device=device)
-  toy = dataclasses.replace(cfg.env.toy_slam, seed=cfg.seed)
+  sim = dataclasses.replace(cfg.env.sim, scene=cfg.scene, num_worlds=num_envs, seed=seed, device=device)
+  toy = dataclasses.replace(cfg.env.toy_slam, seed=seed)
   env = dataclasses.replace(cfg.env, sim=sim, toy_slam=toy, variant=cfg.variant)
   return dataclasses.replace(cfg, device=device, num_envs=num_envs, env=env)
 

@@ -107,6 +107,8 @@ class AslamRunner(OnPolicyRunner):
     and storage) and 'update' (returns + PPO epochs).
     """
     env, alg, cfg = self.env, self.alg, self.cfg
+    if self.is_distributed:
+      alg.broadcast_parameters()  # every rank starts from rank 0's weights
     if init_at_random_ep_len:
       env.episode_length_buf.copy_(torch.randint_like(env.episode_length_buf, high=int(env.max_episode_length)))
     obs = env.get_observations().to(self.device)
@@ -172,7 +174,8 @@ class AslamRunner(OnPolicyRunner):
           writer.add_scalar(k, v, it + 1)
       done_it = it + 1 - start_it
       eta = elapsed / done_it * (total_it - it - 1)
-      self.progress(self._line(it + 1, total_it, scalars, eta))
+      if self.gpu_global_rank == 0:
+        self.progress(self._line(it + 1, total_it, scalars, eta))
       if writer is not None and (it + 1) % cfg["save_interval"] == 0:
         self.save(os.path.join(self.logger.log_dir, f"model_{it + 1}.pt"))
         saved_at = it + 1
@@ -227,6 +230,23 @@ class AslamRunner(OnPolicyRunner):
       parts.append(f"U {s['U/mean']:.2f}")
     parts.append(f"ETA {datetime.timedelta(seconds=int(eta))}")
     return " | ".join(parts)
+
+  def _configure_multi_gpu(self) -> None:
+    """rsl-rl's multi-GPU set-up, also on the CPU (gloo) and with NVLink multicast off
+    (aslam.rl.distributed)."""
+    from aslam.rl.distributed import dist_info, init_process_group
+
+    info = dist_info(required=False)
+    self.gpu_world_size = info.world_size
+    self.is_distributed = info.world_size > 1
+    self.gpu_local_rank, self.gpu_global_rank = info.local_rank, info.rank
+    if not self.is_distributed:
+      self.cfg["multi_gpu"] = None
+      return
+    self.cfg["multi_gpu"] = {"global_rank": info.rank, "local_rank": info.local_rank, "world_size": info.world_size}
+    if str(self.device).startswith("cuda") and str(self.device) != f"cuda:{info.local_rank}":
+      raise ValueError(f"device {self.device} does not match local rank {info.local_rank} (expected cuda:{info.local_rank})")
+    init_process_group(info, str(self.device))
 
   # --- checkpoints ----------------------------------------------------------------------------
 

@@ -82,16 +82,20 @@ def train(cfg: Annotated[TrainConfig, tyro.conf.arg(name="")]) -> Path | None:
     run_dir = Path(cfg.log_root) / name
     if run_dir.exists() and any(run_dir.glob("model_*.pt")):
       raise FileExistsError(f"run folder {run_dir} already holds checkpoints: pick another --run-name or --resume {run_dir}")
-  env, runner = build(cfg, log_dir=run_dir)
+  main_rank = int(os.environ.get("RANK", "0")) == 0 or not cfg.distributed
+  env, runner = build(cfg, log_dir=run_dir if main_rank else None)
   import aslam
 
   runner.add_git_repo_to_log(aslam.__file__)
   if ckpt is not None:
     runner.load(str(ckpt))
-    print(f"resumed from {ckpt} at iteration {runner.current_learning_iteration}")
-  run_dir.mkdir(parents=True, exist_ok=True)
-  _write_json(run_dir / "config.json", {**to_dict(cfg), "resumed_from": str(ckpt) if ckpt else None})
-  print(f"run folder {run_dir} | {env.num_envs} envs on {env.device} | scene {cfg.scene} | variant {cfg.variant} | slam {cfg.env.slam}")
+    if main_rank:
+      print(f"resumed from {ckpt} at iteration {runner.current_learning_iteration}")
+  if main_rank:
+    run_dir.mkdir(parents=True, exist_ok=True)
+    _write_json(run_dir / "config.json", {**to_dict(cfg), "resumed_from": str(ckpt) if ckpt else None, "world_size": runner.gpu_world_size})
+    ranks = f" x {runner.gpu_world_size} ranks" if runner.is_distributed else ""
+    print(f"run folder {run_dir} | {env.num_envs} envs{ranks} on {env.device} | scene {cfg.scene} | variant {cfg.variant} | slam {cfg.env.slam}")
   runner.learn(cfg.iterations, init_at_random_ep_len=cfg.init_at_random_ep_len and ckpt is None)
   return run_dir
 

@@ -1,0 +1,59 @@
+"""Distributed training (issue 9) without GPUs: 2 processes on the CPU with gloo, under torchrun."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+
+import pytest
+import torch
+
+from aslam.rl.distributed import NO_MULTICAST, dist_info
+
+SCRIPT = textwrap.dedent(
+  """
+  import os, sys, torch
+  from aslam.env.config import EnvConfig
+  from aslam.rl.config import TrainConfig, resolve
+  from aslam.rl.train import build
+
+  out = sys.argv[1]
+  cfg = resolve(TrainConfig(distributed=True, device="cpu", num_envs=2, steps_per_env=4, seed=3, env=EnvConfig(slam="toy")))
+  env, runner = build(cfg, log_dir=None, progress=lambda s: None)
+  init = {k: v.clone() for k, v in runner.alg.actor.state_dict().items()}
+  spawn = env.sim.pose.clone()
+  runner.learn(2)
+  rank = int(os.environ["RANK"])
+  torch.save({"actor": runner.alg.actor.state_dict(), "init": init, "spawn": spawn, "seed": cfg.env.sim.seed,
+              "world_size": runner.gpu_world_size, "env": {k: os.environ.get(k) for k in %r}}, f"{out}/rank{rank}.pt")
+  """
+  % (list(NO_MULTICAST),)
+)
+
+
+def test_two_cpu_ranks_agree_on_parameters(tmp_path):
+  script = tmp_path / "ddp.py"
+  script.write_text(SCRIPT)
+  env = {k: v for k, v in os.environ.items() if k not in ("RANK", "WORLD_SIZE", "LOCAL_RANK")}
+  cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", str(script), str(tmp_path)]
+  proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=900)
+  assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+  r0, r1 = (torch.load(tmp_path / f"rank{r}.pt", weights_only=False) for r in (0, 1))
+  assert r0["world_size"] == r1["world_size"] == 2
+  assert r0["seed"] != r1["seed"], "ranks must be seeded differently"
+  assert not torch.equal(r0["spawn"], r1["spawn"]), "ranks must simulate different worlds"
+  for k in r0["actor"]:
+    assert torch.equal(r0["actor"][k], r1["actor"][k]), f"parameter {k} differs between ranks"
+  moved = any(not torch.equal(r0["actor"][k], r0["init"][k]) for k in r0["actor"] if r0["actor"][k].is_floating_point())
+  assert moved, "two PPO iterations must change the parameters"
+  assert r0["env"] == {"NCCL_NVLS_ENABLE": "0", "TORCH_SYMM_MEM_DISABLE_MULTICAST": "1", "NVSHMEM_DISABLE_NVLS": "1"}
+
+
+def test_distributed_needs_torchrun(monkeypatch):
+  for k in ("RANK", "WORLD_SIZE", "LOCAL_RANK"):
+    monkeypatch.delenv(k, raising=False)
+  with pytest.raises(RuntimeError, match="torchrun"):
+    dist_info()
+  assert dist_info(required=False).world_size == 1

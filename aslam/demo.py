@@ -1,8 +1,9 @@
-"""``aslam demo``: robots wander in a scene; one PNG of the walls, their trajectories and last scans.
+"""``aslam demo``: robots explore a scene while the Warp SLAM maps it; one PNG of the walls,
+the true and estimated trajectories, the last scans, and one robot's SLAM map.
 
-At this stage the robots follow a scripted reactive policy (``wander``): drive forward, slow
-down and turn toward the more open side when the front of the scan closes in. Later issues
-run the trained policy with the SLAM estimate through the same ``rollout`` / ``plot_demo``.
+The robots follow a scripted reactive policy (``wander``: drive forward, slow down and turn
+toward the more open side when the front of the scan closes in), or a trained policy
+(``--checkpoint``, an ``aslam train`` checkpoint), through the same ``rollout`` / ``plot_demo``.
 """
 
 from __future__ import annotations
@@ -78,32 +79,73 @@ class Rollout:
   """(N,) number of control steps each robot spent touching an obstacle."""
   seconds: float
   """Wall time of the steps after the first (the first may compile kernels)."""
+  estimates: np.ndarray | None = None
+  """(steps + 1, N, 3) SLAM estimates (None without SLAM)."""
+  u: np.ndarray | None = None
+  """(steps + 1, N) uncertainty U_t of the SLAM estimate."""
+  occupancy: np.ndarray | None = None
+  """(H, W) occupancy probability of robot 0's SLAM map at the end."""
+  map_extent: tuple[float, float, float, float] | None = None
 
 
-def rollout(sim: BatchSim, steps: int, cfg: WanderConfig, seed: int = 0) -> Rollout:
-  """Runs ``steps`` control steps of the wander policy from the current state of ``sim``."""
+def rollout(sim: BatchSim, steps: int, cfg: WanderConfig, seed: int = 0, slam=None, policy=None) -> Rollout:
+  """Runs ``steps`` control steps from the current state of ``sim``.
+
+  Args:
+    sim: the simulator.
+    steps: control steps.
+    cfg: the wander policy's constants (used when ``policy`` is None).
+    seed: seeds the wander jitter.
+    slam: an optional ``WarpSlam`` for the same worlds, reset here to the start poses.
+    policy: optional ``policy(sim, slam) -> (v, w)`` (e.g. a trained policy; ``slam`` may be None).
+  """
+  from aslam.uncertainty import u_fixed
+
   dev = sim.torch_device
   gen = torch.Generator(device=dev)
   gen.manual_seed(seed)
   angles = torch.as_tensor(sim.lidar.angles_np, device=dev)
   poses = torch.empty(steps + 1, sim.nworld, 3, device=dev)
+  est = torch.empty_like(poses) if slam is not None else None
+  us = torch.zeros(steps + 1, sim.nworld, device=dev)
   collisions = torch.zeros(sim.nworld, dtype=torch.int64, device=dev)
   poses[0].copy_(sim.pose)
+  if slam is not None:
+    slam.reset(torch.arange(sim.nworld, device=dev), sim.pose.clone())
+    est[0].copy_(slam.pose)
+    us[0] = u_fixed(slam.cov)
   t0 = time.perf_counter()
   for k in range(steps):
     if k == 1:
       if dev.type == "cuda":
         torch.cuda.synchronize(dev)
       t0 = time.perf_counter()
-    v, w = wander(sim.ranges, angles, cfg, gen)
+    v, w = wander(sim.ranges, angles, cfg, gen) if policy is None else policy(sim, slam)
     sim.step(v, w)
     poses[k + 1].copy_(sim.pose)
     collisions += sim.collided
+    if slam is not None:
+      p, cov = slam.step(sim.ranges, sim.odom)
+      est[k + 1].copy_(p)
+      us[k + 1] = u_fixed(cov)
   if dev.type == "cuda":
     torch.cuda.synchronize(dev)
   seconds = time.perf_counter() - t0
   sim.check()
-  return Rollout(poses.cpu().numpy(), sim.ranges.cpu().numpy(), collisions.cpu().numpy(), seconds)
+  run = Rollout(poses.cpu().numpy(), sim.ranges.cpu().numpy(), collisions.cpu().numpy(), seconds)
+  if slam is not None:
+    run.estimates = est.cpu().numpy()
+    run.u = us.cpu().numpy()
+    run.occupancy = torch.sigmoid(slam.logodds[0]).cpu().numpy()
+    run.map_extent = slam.grid_extent
+  return run
+
+
+def ate(run: Rollout) -> np.ndarray:
+  """(N,) RMSE of the SLAM position error over the rollout."""
+  if run.estimates is None:
+    return np.full(run.poses.shape[1], np.nan)
+  return np.sqrt(np.mean(np.sum((run.estimates[:, :, :2] - run.poses[:, :, :2]) ** 2, axis=-1), axis=0))
 
 
 def open_start(sim: BatchSim, clearance: float = 0.6, tries: int = 50) -> None:
@@ -153,7 +195,9 @@ def plot_demo(path: Path, sim: BatchSim, run: Rollout, title: str) -> Path:
   from matplotlib.collections import PolyCollection
 
   tris = _wall_triangles(sim)
-  fig, ax = plt.subplots(figsize=(8, 8), dpi=120)
+  with_map = run.occupancy is not None
+  fig, axes = plt.subplots(1, 2 if with_map else 1, figsize=(16 if with_map else 8, 8), dpi=110, squeeze=False)
+  ax = axes[0, 0]
   ax.add_collection(PolyCollection(tris, facecolors="0.45", edgecolors="0.45", linewidths=0.2))
   colours = plt.get_cmap("tab10")
   pts = lidar_points(run.poses[-1], run.ranges, sim.lidar.angles_np, sim.robot.lidar_pos, sim.cfg.lidar.max_range)
@@ -161,6 +205,8 @@ def plot_demo(path: Path, sim: BatchSim, run: Rollout, title: str) -> Path:
     col = colours(i % 10)
     xy = run.poses[:, i, :2]
     ax.plot(xy[:, 0], xy[:, 1], "-", color=col, lw=1.6, label=f"robot {i}" + (f" ({run.collisions[i]} contact steps)" if run.collisions[i] else ""))
+    if run.estimates is not None:
+      ax.plot(run.estimates[:, i, 0], run.estimates[:, i, 1], "--", color=col, lw=1.0, alpha=0.9)
     ax.scatter(pts[i][:, 0], pts[i][:, 1], s=4, color=col, alpha=0.8, zorder=3)
     ax.plot(*xy[0], "o", color=col, ms=8, mec="k", zorder=4)
     x, y, th = run.poses[-1, i]
@@ -177,7 +223,21 @@ def plot_demo(path: Path, sim: BatchSim, run: Rollout, title: str) -> Path:
   ax.set_title(title)
   ax.plot([], [], "ko", ms=6, label="start")
   ax.plot([], [], "k.", ms=4, label="last scan")
-  ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, framealpha=0.9)
+  if run.estimates is not None:
+    ax.plot([], [], "k--", lw=1.0, label="SLAM estimate")
+  ax.legend(loc="upper left", fontsize=8, framealpha=0.9)
+  if with_map:
+    mx = axes[0, 1]
+    mx.imshow(run.occupancy, origin="lower", extent=run.map_extent, cmap="Greys", vmin=0.0, vmax=1.0, interpolation="nearest")
+    mx.plot(run.poses[:, 0, 0], run.poses[:, 0, 1], "-", color=colours(0), lw=1.6, label="ground truth")
+    mx.plot(run.estimates[:, 0, 0], run.estimates[:, 0, 1], "--", color="tab:red", lw=1.2, label="SLAM estimate")
+    mx.plot(*run.poses[0, 0, :2], "o", color=colours(0), ms=8, mec="k")
+    mx.set_xlim(lo[0] - pad, hi[0] + pad)
+    mx.set_ylim(lo[1] - pad, hi[1] + pad)
+    mx.set_aspect("equal")
+    mx.set_xlabel("x (m)")
+    mx.set_title(f"robot 0: Warp SLAM occupancy map (ATE {ate(run)[0]:.3f} m, final U {run.u[-1, 0]:.2f})")
+    mx.legend(loc="upper left", fontsize=8, framealpha=0.9)
   path.parent.mkdir(parents=True, exist_ok=True)
   fig.savefig(path, bbox_inches="tight")
   plt.close(fig)
@@ -185,9 +245,16 @@ def plot_demo(path: Path, sim: BatchSim, run: Rollout, title: str) -> Path:
 
 
 def demo(
-  out: Path = Path("results/demo"), scene: str = "env1", num_worlds: int = 4, steps: int = 300, seed: int = 0, device: str | None = None
+  out: Path = Path("results/demo"),
+  scene: str = "env1",
+  num_worlds: int = 4,
+  steps: int = 300,
+  seed: int = 0,
+  device: str | None = None,
+  slam: bool = True,
+  checkpoint: Path | None = None,
 ) -> Path:
-  """Runs robots with the scripted wander policy and writes ``<out>/demo.png``.
+  """Runs robots (scripted wander, or a trained policy) with the Warp SLAM; writes ``<out>/demo.png``.
 
   Args:
     out: output folder.
@@ -196,6 +263,8 @@ def demo(
     steps: control steps of 0.1 s.
     seed: seeds the spawn poses, the sensor noise and the policy's jitter.
     device: 'cpu' or 'cuda:0'; default: CUDA when present.
+    slam: run the Warp SLAM and draw its estimates and robot 0's map.
+    checkpoint: an ``aslam train`` checkpoint to drive the robots instead of the scripted policy.
 
   Returns:
     The path of the PNG.
@@ -205,16 +274,56 @@ def demo(
   import warp as wp
 
   wp.config.log_level = wp.LOG_WARNING  # no line per kernel module load
+  policy, who = None, "scripted wander"
+  if checkpoint is not None:
+    policy = _checkpoint_policy(Path(checkpoint))
+    who = f"policy {Path(checkpoint).parent.name}/{Path(checkpoint).name}"
   sim = BatchSim(SimConfig(scene=scene, num_worlds=num_worlds, device=device, seed=seed))
   open_start(sim)
-  run = rollout(sim, steps, WanderConfig(), seed=seed)
+  mapper = None
+  if slam:
+    from aslam.slam import SlamConfig, WarpSlam
+
+    mapper = WarpSlam(SlamConfig(), sim.nworld, sim.lidar.angles_np, sim.robot.lidar_pos, sim.cfg.lidar.min_range, sim.cfg.lidar.max_range, device=sim.device)
+  run = rollout(sim, steps, WanderConfig(), seed=seed, slam=mapper, policy=policy)
   rate = (steps - 1) / run.seconds if steps > 1 and run.seconds > 0 else float("nan")
   touching = int((run.collisions > 0).sum())
-  title = f"{Path(scene).stem}: {num_worlds} robots, {steps} steps ({steps * sim.cfg.control_dt:.0f} s), scripted wander"
+  title = f"{Path(scene).stem}: {num_worlds} robots, {steps} steps ({steps * sim.cfg.control_dt:.0f} s), {who}"
   png = plot_demo(Path(out) / "demo.png", sim, run, title)
   print(f"wrote {png}")
+  slam_txt = f", SLAM ATE RMSE {np.mean(ate(run)):.3f} m (mean over robots)" if mapper is not None else ""
   print(
     f"demo: {num_worlds} robots x {steps} steps in {scene} on {sim.device}: {rate:.1f} steps/s ({rate * num_worlds:.0f} robot-steps/s), "
-    f"collisions: {touching} of {num_worlds} robots touched an obstacle ({int(run.collisions.sum())} contact steps)"
+    f"collisions: {touching} of {num_worlds} robots touched an obstacle ({int(run.collisions.sum())} contact steps){slam_txt}"
   )
   return png
+
+
+def _checkpoint_policy(path: Path):
+  """``policy(sim, slam) -> (v, w)`` from an ``aslam train`` checkpoint: the exported actor
+  (normalizer, GRU, MLP, action mapping) on [ranges, yaw, U] with the run's U normalization."""
+  from aslam.rl.export import ExportedActor, load_policy
+  from aslam.uncertainty import UncertaintySignal
+
+  actor, cfg, _ = load_policy(path)
+  model = ExportedActor(actor, cfg.env.action).eval()
+  use_u = cfg.env.variant == "uncertainty"
+  state: dict = {}
+
+  def policy(sim: BatchSim, slam) -> tuple[torch.Tensor, torch.Tensor]:
+    parts = [sim.ranges, sim.imu[:, :1]]
+    if use_u:
+      if slam is None:
+        raise ValueError(f"{path} was trained with U in the observation: run the demo with the SLAM (--slam)")
+      if "u" not in state:
+        state["u"] = UncertaintySignal(cfg.env.uncertainty, sim.nworld, sim.torch_device)
+      parts.append(state["u"](slam.cov)[:, None])
+    obs = torch.cat(parts, dim=-1).cpu()
+    h = state.get("h", model.initial_state(obs.shape[0]))
+    with torch.no_grad():
+      cmd, _, h = model(obs, h)
+    state["h"] = h
+    cmd = cmd.to(sim.torch_device)
+    return cmd[:, 0], cmd[:, 1]
+
+  return policy

@@ -78,7 +78,7 @@ def _drive(sim, k: int) -> None:
 
 def bench_sim(sizes, scene: str, device: str, variants: list[str], reps: int) -> list[_Row]:
   from aslam.lidar import LidarConfig
-  from aslam.sim import BatchSim, SimConfig
+  from aslam.sim import SimConfig
 
   presets = {
     "5 substeps, mesh lidar": {"substeps": 5},
@@ -90,20 +90,26 @@ def bench_sim(sizes, scene: str, device: str, variants: list[str], reps: int) ->
   rows = []
   for n in sizes:
     for name in variants:
-      cfg = replace(SimConfig(scene=scene, num_worlds=n, device=device), **presets[name])
-      sim = BatchSim(cfg)
-      _drive(sim, 20)
-      sim.check()
-      def physics():
-        sim._step_physics()
+      rows += _bench_sim_variant(replace(SimConfig(scene=scene, num_worlds=n, device=device), **presets[name]), name, reps)
+  return rows
 
-      rows.append(_Row("physics", n, name, time_stage(physics, device, reps)))
-      ones = sim._ones
-      rows.append(_Row("lidar", n, name, time_stage(lambda: sim.lidar.scan(sim.d.qpos, ones, sim._counter), device, reps)))
-      rows.append(_Row("sim step", n, name, time_stage(sim._step_impl, device, reps)))
-      sim.check()
-      print(f"  done N={n} {name}: max contacts in a substep {sim.max_contacts_seen}", flush=True)
-      del sim
+
+def _bench_sim_variant(cfg, name: str, reps: int) -> list[_Row]:
+  """Physics, lidar and the whole sim step of one configuration (the sim is freed on return)."""
+  from aslam.sim import BatchSim
+
+  sim = BatchSim(cfg)
+  n, device = cfg.num_worlds, sim.device
+  _drive(sim, 20)
+  sim.check()
+  lidar, qpos, ones, counter = sim.lidar, sim.d.qpos, sim._ones, sim._counter
+  rows = [
+    _Row("physics", n, name, time_stage(sim._step_physics, device, reps)),
+    _Row("lidar", n, name, time_stage(lambda: lidar.scan(qpos, ones, counter), device, reps)),
+    _Row("sim step", n, name, time_stage(sim._step_impl, device, reps)),
+  ]
+  sim.check()
+  print(f"  done N={n} {name}: max contacts in a substep {sim.max_contacts_seen}", flush=True)
   return rows
 
 
@@ -125,8 +131,8 @@ def bench_slam(sizes, scene: str, device: str, reps: int, modes=("anchor",)) -> 
       stages = {
         "advance": slam._advance,
         "match": slam._match,
-        "gauss-newton": lambda: [f() for _ in range(slam.cfg.gn_iterations) for f in (slam._linearize, lambda: slam._solve(slam.cfg.damping, True))],
-        "covariance": lambda: (slam._linearize(), slam._solve(0.0, False)),
+        "gauss-newton": lambda s=slam: [f() for _ in range(s.cfg.gn_iterations) for f in (s._linearize, lambda: s._solve(s.cfg.damping, True))],
+        "covariance": lambda s=slam: (s._linearize(), s._solve(0.0, False)),
         "map update": slam._integrate,
         "slam step": slam._step_impl,
       }
@@ -161,7 +167,15 @@ def slam_accuracy(scene: str, device: str, n: int = 64, steps: int = 600, seed: 
   keep = ~collided
   ate = float(np.sqrt(np.mean(err[:, keep] ** 2)))
   best_lag, best_r = lagged_correlation(err[:, keep], u[:, keep])
-  return {"scene": scene, "envs": int(keep.sum()), "steps": steps, "ate_rmse_m": ate, "best_lag": best_lag, "pearson": best_r, "mean_u": float(u.mean())}
+  return {
+    "scene": scene,
+    "envs": int(keep.sum()),
+    "steps": steps,
+    "ate_rmse_m": ate,
+    "best_lag": best_lag,
+    "pearson": best_r,
+    "mean_u": float(u.mean()),
+  }
 
 
 def wander(ranges: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -235,8 +249,10 @@ def bench(
     results["slam"] = [r.__dict__ for r in rows]
   if what in ("accuracy", "all"):
     acc = slam_accuracy(scene, device, n=accuracy_envs)
-    print(f"\nSLAM accuracy ({scene}, {acc['envs']} envs without collision, {acc['steps']} steps, wander policy): "
-          f"ATE RMSE {acc['ate_rmse_m']:.4f} m, Pearson corr(error, U shifted by {acc['best_lag']} steps) = {acc['pearson']:.3f}, mean U {acc['mean_u']:.3f}")
+    print(
+      f"\nSLAM accuracy ({scene}, {acc['envs']} envs without collision, {acc['steps']} steps, wander policy): "
+      f"ATE RMSE {acc['ate_rmse_m']:.4f} m, Pearson corr(error, U shifted by {acc['best_lag']} steps) = {acc['pearson']:.3f}, mean U {acc['mean_u']:.3f}"
+    )
     results["accuracy"] = acc
   if out is not None:
     out.parent.mkdir(parents=True, exist_ok=True)

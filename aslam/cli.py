@@ -13,7 +13,11 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
   "train": ("aslam.rl.train", "train", "Train an Active-SLAM policy (PPO + GRU, rsl-rl); checkpoints and tensorboard in runs/<name>/."),
   "play": ("aslam.rl.play", "play", "Roll out a checkpoint: PNG of the SLAM map with true and estimated trajectories; optional viewer / MP4."),
   "export": ("aslam.rl.export", "export", "Export a checkpoint's recurrent actor to ONNX and TorchScript (hidden state as input/output)."),
+  "finetune": ("aslam.bridge.finetune", "finetune", "Fine-tune a trained policy against an external SLAM through the training bridge."),
   "usd2mjcf": ("aslam.usd.cli", "usd2mjcf", "USD scene -> MJCF (+ mesh assets)."),
+  "eval": ("aslam.eval.run", "eval", "Evaluate agents (checkpoint, random, frontier) on scenes; write tables and figures."),
+  "plot-training": ("aslam.eval.figures", "plot_training", "Plot training curves from a tensorboard run directory."),
+  "validate": ("aslam.validate.report", "validate", "Validate the Warp SLAM against gtsam; write a markdown report."),
 }
 
 

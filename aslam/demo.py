@@ -284,7 +284,9 @@ def demo(
   if slam:
     from aslam.slam import SlamConfig, WarpSlam
 
-    mapper = WarpSlam(SlamConfig(), sim.nworld, sim.lidar.angles_np, sim.robot.lidar_pos, sim.cfg.lidar.min_range, sim.cfg.lidar.max_range, device=sim.device)
+    mapper = WarpSlam(
+      SlamConfig(), sim.nworld, sim.lidar.angles_np, sim.robot.lidar_pos, sim.cfg.lidar.min_range, sim.cfg.lidar.max_range, device=sim.device
+    )
   run = rollout(sim, steps, WanderConfig(), seed=seed, slam=mapper, policy=policy)
   rate = (steps - 1) / run.seconds if steps > 1 and run.seconds > 0 else float("nan")
   touching = int((run.collisions > 0).sum())

@@ -6,8 +6,8 @@ import numpy as np
 from PIL import Image
 
 from aslam.demo import demo
-from aslam.rl.config import TrainConfig
 from aslam.env.config import EnvConfig
+from aslam.rl.config import TrainConfig
 from aslam.rl.train import train
 
 
@@ -24,6 +24,8 @@ def test_demo_with_slam_writes_png(tmp_path):
 
 
 def test_demo_runs_a_checkpoint(tmp_path):
-  run = train(TrainConfig(device="cpu", num_envs=2, iterations=1, steps_per_env=4, log_root=str(tmp_path / "runs"), run_name="t", env=EnvConfig(slam="toy")))
+  run = train(
+    TrainConfig(device="cpu", num_envs=2, iterations=1, steps_per_env=4, log_root=str(tmp_path / "runs"), run_name="t", env=EnvConfig(slam="toy"))
+  )
   png = demo(out=tmp_path / "demo", num_worlds=2, steps=10, device="cpu", checkpoint=run / "model_1.pt")
   _busy_png(png)

@@ -1,8 +1,8 @@
 #!/usr/bin/env python3
 """Maze layout JSON -> MJCF scenes. Same as `aslam maze2mjcf`.
 
-  python tools/maze2mjcf.py assets/layouts/paper_mazes.json --out-dir assets/mjcf
-  python tools/maze2mjcf.py my_layouts.json --names mymaze --out-dir scenes/
+python tools/maze2mjcf.py assets/layouts/paper_mazes.json --out-dir assets/mjcf
+python tools/maze2mjcf.py my_layouts.json --names mymaze --out-dir scenes/
 """
 
 import sys

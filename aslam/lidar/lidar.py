@@ -212,7 +212,7 @@ class Lidar:
     if cfg.backend == "mesh":
       verts, faces, _ = static_scene_triangles(mjm, groups=cfg.groups, exclude_body=robot_body)
       if len(faces) == 0:
-        raise ValueError("lidar: the scene has no static geometry in groups %s to cast against" % (cfg.groups,))
+        raise ValueError(f"lidar: the scene has no static geometry in groups {cfg.groups} to cast against")
       self.mesh = wp.Mesh(
         points=wp.array(verts.astype(np.float32), dtype=wp.vec3, device=device),
         indices=wp.array(faces.ravel(), dtype=int, device=device),
@@ -234,7 +234,9 @@ class Lidar:
       self._geomgroup = vec6(*[1 if g in cfg.groups else 0 for g in range(6)])
       self._rc = None
       if cfg.mjwarp_bvh:
-        self._rc = mjw.create_render_context(mjm, nworld=nworld, cam_res=(1, 1), render_rgb=False, render_depth=False, enabled_geom_groups=list(cfg.groups))
+        self._rc = mjw.create_render_context(
+          mjm, nworld=nworld, cam_res=(1, 1), render_rgb=False, render_depth=False, enabled_geom_groups=list(cfg.groups)
+        )
 
   def scan(self, qpos: wp.array, mask: wp.array, counter: wp.array) -> None:
     """Scans the worlds whose ``mask`` is nonzero from the robot pose in ``qpos``."""
@@ -244,7 +246,20 @@ class Lidar:
       wp.launch(
         _scan_mesh,
         dim=dim,
-        inputs=[self.mesh.id, self.angles, self.mount, self.qadr, cfg.noise_sd, cfg.resolution, cfg.min_range, cfg.max_range, self.seed, qpos, mask, counter],
+        inputs=[
+          self.mesh.id,
+          self.angles,
+          self.mount,
+          self.qadr,
+          cfg.noise_sd,
+          cfg.resolution,
+          cfg.min_range,
+          cfg.max_range,
+          self.seed,
+          qpos,
+          mask,
+          counter,
+        ],
         outputs=[self.true_dist, self.ranges],
         device=self.device,
       )
@@ -252,7 +267,9 @@ class Lidar:
       wp.launch(_ray_setup, dim=dim, inputs=[self.angles, self.mount, self.qadr, qpos], outputs=[self._pnt, self._vec], device=self.device)
       if self._rc is not None:
         self._mjw.refit_bvh(self._m, self._d, self._rc)
-      self._mjw.rays(self._m, self._d, self._pnt, self._vec, self._geomgroup, True, self._bodyexclude, self._dist, self._geomid, self._normal, self._rc)
+      self._mjw.rays(
+        self._m, self._d, self._pnt, self._vec, self._geomgroup, True, self._bodyexclude, self._dist, self._geomid, self._normal, self._rc
+      )
       wp.launch(
         _noise_from_dist,
         dim=dim,

@@ -1,6 +1,6 @@
 """Scenes: built-in names, MJCF files, and the maze-layout generator."""
 
-from aslam.scenes.maze import LayoutError, MazeLayout, load_layouts, layout_to_mjcf, write_scenes
+from aslam.scenes.maze import LayoutError, MazeLayout, layout_to_mjcf, load_layouts, write_scenes
 from aslam.scenes.registry import BUILTIN_SCENES, SceneError, compose_scene, resolve_scene
 
 __all__ = [

@@ -257,8 +257,12 @@ def layout_to_mjcf(layout: MazeLayout, source: str = "") -> str:
     '    <light pos="0 0 6" dir="0 0 -1" directional="true" diffuse="0.8 0.8 0.8"/>',
     f'    <geom name="floor" type="plane" size="{_fmt(cx + 1, cy + 1, 0.1)}" material="floor" contype="0" conaffinity="0" group="2"/>',
   ]
-  border = {"border_south": _rect_poly(0, 0, w, b), "border_north": _rect_poly(0, h - b, w, b),
-            "border_west": _rect_poly(0, b, b, h - 2 * b), "border_east": _rect_poly(w - b, b, b, h - 2 * b)}
+  border = {
+    "border_south": _rect_poly(0, 0, w, b),
+    "border_north": _rect_poly(0, h - b, w, b),
+    "border_west": _rect_poly(0, b, b, h - 2 * b),
+    "border_east": _rect_poly(w - b, b, b, h - 2 * b),
+  }
   for name, poly in border.items():
     lines.append(_box_geom(name, poly, cx, cy, hz))
   for i, r in enumerate(layout.rects):

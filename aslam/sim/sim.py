@@ -9,10 +9,8 @@ is written in place (the data pointers never change).
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
-import mujoco
 import mujoco_warp as mjw
 import numpy as np
 import torch
@@ -105,7 +103,9 @@ class BatchSim:
     self.wp_device = wp.get_device(self.device)
     self.torch_device = torch.device("cuda", self.wp_device.ordinal) if self.wp_device.is_cuda else torch.device("cpu")
     self.nworld = n = cfg.num_worlds
-    self.mjm, self.robot = compose_scene(cfg.scene, timestep=cfg.control_dt / cfg.substeps, solver_iterations=cfg.solver_iterations, ls_iterations=cfg.ls_iterations)
+    self.mjm, self.robot = compose_scene(
+      cfg.scene, timestep=cfg.control_dt / cfg.substeps, solver_iterations=cfg.solver_iterations, ls_iterations=cfg.ls_iterations
+    )
     self.spawn_poses_np = spawn_candidates(self.mjm, self.robot, cfg.spawn_candidates, cfg.spawn_margin, seed=cfg.seed)
     with wp.ScopedDevice(self.device):
       self.m = mjw.put_model(self.mjm)
@@ -117,7 +117,9 @@ class BatchSim:
       self._alloc()
       if cfg.lidar.backend == "mjwarp":
         mjw.forward(self.m, self.d)
-      self.lidar = Lidar(cfg.lidar, self.mjm, n, self.robot.qpos_adr, self.robot.lidar_pos, self.robot.body_id, self.device, seed=cfg.seed, m=self.m, d=self.d)
+      self.lidar = Lidar(
+        cfg.lidar, self.mjm, n, self.robot.qpos_adr, self.robot.lidar_pos, self.robot.body_id, self.device, seed=cfg.seed, m=self.m, d=self.d
+      )
     self._views()
     self._gen = torch.Generator(device=self.torch_device)
     self._gen.manual_seed(cfg.seed)
@@ -232,7 +234,21 @@ class BatchSim:
       K.reset_kernel,
       dim=self.nworld,
       inputs=[self.qadr, self.dadr, self._reset_mask, self._reset_pose],
-      outputs=[d.qpos, d.qvel, d.qacc_warmstart, d.ctrl, self._counter, self._pose, self._prev, self._odom_gt, self._odom, self._imu, self._collided, self._depth, self._applied],
+      outputs=[
+        d.qpos,
+        d.qvel,
+        d.qacc_warmstart,
+        d.ctrl,
+        self._counter,
+        self._pose,
+        self._prev,
+        self._odom_gt,
+        self._odom,
+        self._imu,
+        self._collided,
+        self._depth,
+        self._applied,
+      ],
     )
     self.lidar.scan(d.qpos, self._reset_mask, self._counter)
 
@@ -301,9 +317,7 @@ class BatchSim:
         f"({self.cfg.nconmax} per world); raise SimConfig.nconmax"
       )
     if flags[2]:
-      raise SimOverflowError(
-        f"constraint buffer overflow: a world needed {flags[3]} constraint rows, njmax={self.d.njmax}; raise SimConfig.njmax"
-      )
+      raise SimOverflowError(f"constraint buffer overflow: a world needed {flags[3]} constraint rows, njmax={self.d.njmax}; raise SimConfig.njmax")
 
   @property
   def max_contacts_seen(self) -> int:

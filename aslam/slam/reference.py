@@ -53,7 +53,9 @@ def right_jacobian(xi):
   if abs(t) < 1e-6:
     return np.array([[1, 0.5 * t, -0.5 * r2], [-0.5 * t, 1, 0.5 * r1], [0, 0, 1]])
   s, c = np.sin(t), np.cos(t)
-  return np.array([[s / t, (1 - c) / t, (t * r1 - r2 + r2 * c - r1 * s) / t**2], [(c - 1) / t, s / t, (r1 + t * r2 - r1 * c - r2 * s) / t**2], [0, 0, 1]])
+  return np.array(
+    [[s / t, (1 - c) / t, (t * r1 - r2 + r2 * c - r1 * s) / t**2], [(c - 1) / t, s / t, (r1 + t * r2 - r1 * c - r2 * s) / t**2], [0, 0, 1]]
+  )
 
 
 def adjoint(p):
@@ -138,4 +140,11 @@ def random_window(rng: np.random.Generator, n: int, mode: str = "anchor", scan_p
   prior_mean = compose(truth[0], rng.normal(0, [0.03, 0.03, 0.03]))
   info = np.linalg.inv(rand_cov(0.15, 0.25))
   grad = rng.normal(0, 1.0, 3) if mode == "marginalize" else np.zeros(3)
-  return {"mode": mode, "poses": poses, "prior": {"mean": prior_mean, "info": info, "grad": grad}, "odometry": odometry, "scans": scans, "truth": truth}
+  return {
+    "mode": mode,
+    "poses": poses,
+    "prior": {"mean": prior_mean, "info": info, "grad": grad},
+    "odometry": odometry,
+    "scans": scans,
+    "truth": truth,
+  }

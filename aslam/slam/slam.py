@@ -177,7 +177,9 @@ class WarpSlam:
   ``logodds`` (N, H, W).
   """
 
-  def __init__(self, cfg: SlamConfig, num_envs: int, beam_angles, lidar_mount, min_range: float = 0.1, max_range: float = 10.0, device: str | None = None):
+  def __init__(
+    self, cfg: SlamConfig, num_envs: int, beam_angles, lidar_mount, min_range: float = 0.1, max_range: float = 10.0, device: str | None = None
+  ):
     if num_envs < 1:
       raise ValueError(f"num_envs must be >= 1, got {num_envs}")
     if cfg.mode not in ("anchor", "marginalize"):
@@ -253,7 +255,13 @@ class WarpSlam:
       self._reset_mask = z(n, dtype=int)
       self._reset_pose = z(n, 3)
     t = wp.to_torch
-    self.pose, self.cov, self.quality, self.degenerate, self.logodds = t(self._pose), t(self._cov), t(self._quality), t(self._degenerate), t(self._logodds)
+    self.pose, self.cov, self.quality, self.degenerate, self.logodds = (
+      t(self._pose),
+      t(self._cov),
+      t(self._quality),
+      t(self._degenerate),
+      t(self._logodds),
+    )
     self._ranges_t, self._odom_t = t(self._ranges), t(self._odom)
     self._reset_mask_t, self._reset_pose_t = t(self._reset_mask), t(self._reset_pose)
     self._step_graph = self._reset_graph = None
@@ -296,7 +304,18 @@ class WarpSlam:
       W.advance_kernel,
       dim=self.num_envs,
       inputs=[self.mode, cfg.window, self.anchor_info, wp.vec4d(*cfg.odom_sd), self._odom],
-      outputs=[self.count, self.win_pose, self.prior_mean, self.prior_info, self.prior_grad, self.meas, self.meas_info, self.meas_ok, self.odo, self.odo_info],
+      outputs=[
+        self.count,
+        self.win_pose,
+        self.prior_mean,
+        self.prior_info,
+        self.prior_grad,
+        self.meas,
+        self.meas_info,
+        self.meas_ok,
+        self.odo,
+        self.odo_info,
+      ],
     )
 
   def _match(self) -> None:
@@ -308,8 +327,12 @@ class WarpSlam:
     wp.launch(W.newest_pose_kernel, dim=n, inputs=[self.count, self.win_pose], outputs=[self.newest])
     wp.launch(M.count_beams_kernel, dim=n, inputs=[cfg.beam_stride, self.min_range, self.max_range, self._ranges], outputs=[self.used])
     step = wp.vec3(*self.coarse_step)
-    wp.launch(M.coarse_scores_kernel, dim=(n, self.ncand), inputs=[*coarse, self.dims, step, self._logodds, self._ranges, self.newest], outputs=[self.scores])
-    wp.launch(M.coarse_select_kernel, dim=n, inputs=[self.dims, step, cfg.temperature, self.scores, self.newest], outputs=[self.best, self.stats, self.spread])
+    wp.launch(
+      M.coarse_scores_kernel, dim=(n, self.ncand), inputs=[*coarse, self.dims, step, self._logodds, self._ranges, self.newest], outputs=[self.scores]
+    )
+    wp.launch(
+      M.coarse_select_kernel, dim=n, inputs=[self.dims, step, cfg.temperature, self.scores, self.newest], outputs=[self.best, self.stats, self.spread]
+    )
     fine = list(self.coarse_step)
     for _ in range(cfg.refine_levels):
       fine = [f / 3.0 for f in fine]
@@ -319,7 +342,19 @@ class WarpSlam:
     wp.launch(
       _finalize_match_kernel,
       dim=n,
-      inputs=[wp.vec2(*cfg.sd_xy), wp.vec2(*cfg.sd_th), cfg.margin_ref, cfg.min_quality, cfg.min_beams, cfg.map_weight_min, self.used, self.best, self.stats, self.spread, self.count],
+      inputs=[
+        wp.vec2(*cfg.sd_xy),
+        wp.vec2(*cfg.sd_th),
+        cfg.margin_ref,
+        cfg.min_quality,
+        cfg.min_beams,
+        cfg.map_weight_min,
+        self.used,
+        self.best,
+        self.stats,
+        self.spread,
+        self.count,
+      ],
       outputs=[self.map_ready, self._degenerate, self.meas, self.meas_info, self.meas_ok, self._quality, self._weight],
     )
 
@@ -327,7 +362,19 @@ class WarpSlam:
     wp.launch(
       W.linearize_kernel,
       dim=self.num_envs,
-      inputs=[self.mode, self.count, self.win_pose, self.prior_mean, self.prior_info, self.prior_grad, self.meas, self.meas_info, self.meas_ok, self.odo, self.odo_info],
+      inputs=[
+        self.mode,
+        self.count,
+        self.win_pose,
+        self.prior_mean,
+        self.prior_info,
+        self.prior_grad,
+        self.meas,
+        self.meas_info,
+        self.meas_ok,
+        self.odo,
+        self.odo_info,
+      ],
       outputs=[self.hd, self.ho, self.g, self.cost],
     )
 
@@ -355,7 +402,20 @@ class WarpSlam:
     wp.launch(
       G.integrate_kernel,
       dim=(self.num_envs, self.nbeam),
-      inputs=[self.angles, self.mount, self.min_range, self.max_range, wp.vec2(*self.grid_origin), cfg.resolution, cfg.hit, cfg.miss, cfg.clamp, self._ranges, self.newest, self._weight],
+      inputs=[
+        self.angles,
+        self.mount,
+        self.min_range,
+        self.max_range,
+        wp.vec2(*self.grid_origin),
+        cfg.resolution,
+        cfg.hit,
+        cfg.miss,
+        cfg.clamp,
+        self._ranges,
+        self.newest,
+        self._weight,
+      ],
       outputs=[self._logodds],
     )
 
@@ -423,7 +483,11 @@ class WarpSlam:
     return {
       "mode": self.cfg.mode,
       "poses": poses,
-      "prior": {"mean": self.prior_mean.numpy()[env].copy(), "info": self.prior_info.numpy()[env].copy(), "grad": self.prior_grad.numpy()[env].copy()},
+      "prior": {
+        "mean": self.prior_mean.numpy()[env].copy(),
+        "info": self.prior_info.numpy()[env].copy(),
+        "grad": self.prior_grad.numpy()[env].copy(),
+      },
       "odometry": [(i - 1, i, odo[i].copy(), np.linalg.inv(odo_info[i])) for i in range(1, n)],
       "scans": [(i, meas[i].copy(), np.linalg.inv(meas_info[i])) for i in range(n) if ok[i]],
     }

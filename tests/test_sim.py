@@ -491,6 +491,10 @@ def test_buffer_overflow_is_reported(room, device, kw, needle):
   assert sim.collided.any()  # with the tiny buffer one world's contacts may be the ones dropped
   with pytest.raises(SimOverflowError, match=needle):
     sim.check()
+  sim.check()  # reported once: nothing new has overflowed since
+  sim.step(0.4, 0.0)  # still pressed into the corners: overflows again
+  with pytest.raises(SimOverflowError, match=needle):
+    sim.check()
 
 
 def test_overflow_raises_from_step(room, device):

@@ -311,6 +311,9 @@ class BatchSim:
     """Raises SimOverflowError if a buffer overflowed since the last check (one readback)."""
     self._steps_since_check = 0
     flags = self._overflow.numpy()
+    if flags[0] or flags[2]:
+      # reported once: a later check raises only for new overflows (the maxima are kept)
+      self._overflow.assign(np.array([0, flags[1], 0, flags[3]], dtype=np.int32))
     if flags[0]:
       raise SimOverflowError(
         f"contact buffer overflow: {flags[1]} contacts in one substep exceed naconmax={self.d.naconmax} "

@@ -310,7 +310,7 @@ class BatchSim:
   def check(self) -> None:
     """Raises SimOverflowError if a buffer overflowed since the last check (one readback)."""
     self._steps_since_check = 0
-    flags = self._overflow.numpy()
+    flags = self._overflow.numpy().copy()  # on the CPU numpy() is a view of the flags
     if flags[0] or flags[2]:
       # reported once: a later check raises only for new overflows (the maxima are kept)
       self._overflow.assign(np.array([0, flags[1], 0, flags[3]], dtype=np.int32))

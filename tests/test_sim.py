@@ -492,7 +492,8 @@ def test_buffer_overflow_is_reported(room, device, kw, needle):
   with pytest.raises(SimOverflowError, match=needle):
     sim.check()
   sim.check()  # reported once: nothing new has overflowed since
-  sim.step(0.4, 0.0)  # still pressed into the corners: overflows again
+  for _ in range(8):  # still pushing into the corners: overflows again
+    sim.step(0.4, 0.0)
   with pytest.raises(SimOverflowError, match=needle):
     sim.check()
 

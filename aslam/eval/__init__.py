@@ -1,0 +1,1 @@
+"""Evaluation: ground-truth free-space raster, metrics, baseline agents, ``aslam eval`` and figures (docs/evaluation.md)."""

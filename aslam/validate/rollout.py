@@ -1,0 +1,154 @@
+"""One recorded BatchSim rollout fed to several SLAM backends at once (same scans, same odometry).
+
+``run_rollout`` drives N worlds of a scene with the scripted ``aslam.bench.wander`` policy on
+the CPU and, at every control step, hands the same ``sim.ranges`` and ``sim.odom`` to every
+backend: ``WarpSlam`` instances (one per ``SlamConfig``) and optionally ``GtsamSlam`` (a
+``GtsamSlamConfig``). It records the ground truth, the odometry, dead reckoning, collisions,
+each backend's newest pose and covariance (float64 for Warp: ``window_poses``,
+``newest_covariance``), the wall time of each ``step`` call, and, for Warp backends, the
+exported windows at chosen steps (``export_window``: the input of the gtsam rebuild and of the
+fixed-lag replay).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from aslam.slam import SlamConfig
+from aslam.slam import reference as R
+
+__all__ = ["Trace", "Rollout", "run_rollout"]
+
+
+@dataclass
+class Trace:
+  """One backend's outputs over a rollout (index 0: right after the reset)."""
+
+  name: str
+  poses: np.ndarray
+  """(T + 1, N, 3) newest-pose estimates."""
+  covs: np.ndarray
+  """(T + 1, N, 3, 3) newest-pose covariances (body-frame tangent, right perturbation)."""
+  step_ms: np.ndarray
+  """(T,) wall milliseconds of each ``step`` call (all N envs)."""
+  windows: dict[int, list[dict]] = field(default_factory=dict)
+  """step -> per-env ``export_window`` dicts (Warp backends, recorded steps only; step 0 is the reset)."""
+  info: dict[str, np.ndarray] = field(default_factory=dict)
+  """GtsamSlam only: ``last_info`` fields per step, each (T, N) (keyframe, loop_closures_now, ...)."""
+
+
+@dataclass
+class Rollout:
+  scene: str
+  seed: int
+  num_envs: int
+  steps: int
+  truth: np.ndarray
+  """(T + 1, N, 3) ground-truth poses."""
+  odom: np.ndarray
+  """(T, N, 3) the noisy odometry increments every backend saw."""
+  dead_reckoning: np.ndarray
+  """(T + 1, N, 3) the odometry composed from the start pose."""
+  collided: np.ndarray
+  """(T, N) bool, the robot touched an obstacle during the step."""
+  odom_noise: tuple[float, float, float, float]
+  traces: dict[str, Trace]
+
+
+def run_rollout(
+  backends: dict[str, object],
+  steps: int = 600,
+  num_envs: int = 4,
+  seed: int = 0,
+  scene: str = "env1",
+  record_every: dict[str, int] | None = None,
+  odom_noise: tuple[float, float, float, float] | None = None,
+  progress: bool = False,
+) -> Rollout:
+  """Runs the rollout (CPU) and returns every backend's trace.
+
+  Args:
+    backends: name -> ``SlamConfig`` (a ``WarpSlam``) or ``GtsamSlamConfig`` (a ``GtsamSlam``).
+    steps: control steps T.
+    num_envs: worlds N (BatchSim on the CPU costs ~20-30 ms per world and step).
+    seed: BatchSim seed (spawn poses, lidar and odometry noise).
+    scene: BatchSim scene.
+    record_every: name -> k: export every env's window at steps 0, k, 2k, ... (1: every step).
+    odom_noise: BatchSim odometry noise (default: ``SimConfig``'s).
+    progress: print a line every 100 steps.
+  """
+  from aslam.bench import wander
+  from aslam.gtsam_backend.config import GtsamSlamConfig
+  from aslam.sim import BatchSim, SimConfig
+  from aslam.slam import WarpSlam
+
+  record_every = record_every or {}
+  kw = {} if odom_noise is None else {"odom_noise": tuple(odom_noise)}
+  sim = BatchSim(SimConfig(scene=scene, num_worlds=num_envs, device="cpu", seed=seed, spawn_margin=0.3, **kw))
+  n = num_envs
+  objs: dict[str, object] = {}
+  for name, cfg in backends.items():
+    if isinstance(cfg, SlamConfig):
+      objs[name] = WarpSlam(cfg, n, sim.lidar.angles_np, sim.robot.lidar_pos, device="cpu")
+    elif isinstance(cfg, GtsamSlamConfig):
+      from aslam.gtsam_backend import GtsamSlam
+
+      objs[name] = GtsamSlam(n, beam_angles=sim.lidar.angles_np.astype(np.float64), mount=tuple(sim.robot.lidar_pos[:2]), cfg=cfg)
+    else:
+      raise TypeError(f"backend {name!r}: expected SlamConfig or GtsamSlamConfig, got {type(cfg).__name__}")
+  start = sim.pose.clone()
+  truth = np.zeros((steps + 1, n, 3))
+  odom = np.zeros((steps, n, 3))
+  dead = np.zeros((steps + 1, n, 3))
+  collided = np.zeros((steps, n), dtype=bool)
+  truth[0] = dead[0] = start.double().numpy()
+  traces = {name: Trace(name, np.zeros((steps + 1, n, 3)), np.zeros((steps + 1, n, 3, 3)), np.zeros(steps)) for name in objs}
+
+  def read(name: str, k: int, out: tuple[torch.Tensor, torch.Tensor] | None) -> None:
+    obj, tr = objs[name], traces[name]
+    if isinstance(backends[name], SlamConfig):
+      for e in range(n):
+        tr.poses[k, e] = obj.window_poses(e)[-1]
+        tr.covs[k, e] = obj.newest_covariance(e)
+      every = record_every.get(name, 0)
+      if every and k % every == 0:
+        tr.windows[k] = [obj.export_window(e) for e in range(n)]
+    elif out is None:  # GtsamSlam right after the reset: the start pose and its prior
+      ps = backends[name].prior_sigma
+      tr.poses[k] = truth[0]
+      tr.covs[k] = np.diag([ps[0] ** 2, ps[0] ** 2, ps[1] ** 2])
+    else:
+      tr.poses[k] = out[0].double().numpy()
+      tr.covs[k] = out[1].double().numpy()
+      for f, v in obj.last_info.items():
+        tr.info.setdefault(f, np.zeros((steps, n)))[k - 1] = v
+
+  try:
+    for name, obj in objs.items():
+      obj.reset(torch.arange(n), start.clone())
+      read(name, 0, None)
+    t0 = time.perf_counter()
+    for k in range(steps):
+      v, w = wander(sim.ranges, k)
+      sim.step(v, w)
+      truth[k + 1] = sim.pose.double().numpy()
+      odom[k] = sim.odom.double().numpy()
+      collided[k] = sim.collided.numpy() != 0
+      for e in range(n):
+        dead[k + 1, e] = R.compose(dead[k, e], odom[k, e])
+      for name, obj in objs.items():
+        t1 = time.perf_counter()
+        out = obj.step(sim.ranges, sim.odom)
+        traces[name].step_ms[k] = (time.perf_counter() - t1) * 1e3
+        read(name, k + 1, out)
+      if progress and (k + 1) % 100 == 0:
+        print(f"  rollout step {k + 1}/{steps} ({time.perf_counter() - t0:.0f} s)", flush=True)
+  finally:
+    for obj in objs.values():
+      if hasattr(obj, "close"):
+        obj.close()
+  return Rollout(scene, seed, n, steps, truth, odom, dead, collided, tuple(sim.cfg.odom_noise), traces)

@@ -44,6 +44,7 @@ def integrate_kernel(
   hit: float,
   miss: float,
   clamp: float,
+  free_margin: float,
   # Data in:
   ranges_in: wp.array2d[float],
   pose_in: wp.array[wp.vec3d],
@@ -100,8 +101,16 @@ def integrate_kernel(
       nyt = gy - float(cy)
     tmy = nyt * tdy
   max_cells = int(r / res) * 2 + 4
+  # a hit frees only the cells the beam leaves at least ``free_margin`` (cells) before its end:
+  # at grazing incidence a beam crosses the corners of wall cells just before it hits the wall,
+  # and freeing them erodes the walls the matcher aligns to
+  free_until = r / res
+  if is_hit:
+    free_until = r / res - free_margin
   for _ in range(max_cells):
     if cx == end_x and cy == end_y:
+      break
+    if wp.min(tmx, tmy) > free_until:
       break
     if cx >= 0 and cy >= 0 and cx < wd and cy < h:
       _add_clamped(logodds_out, e, cy, cx, w * miss, clamp)

@@ -4,7 +4,9 @@ Score of a candidate pose c: the mean, over the used beams (every ``stride``-th 
 real return), of the occupancy probability p = sigmoid(l) of the map, bilinearly
 interpolated at the beam's endpoint c * (mount + r (cos a, sin a)). Normalized score
 s = clip(2 mean_p - 1, 0, 1): 0 on an unknown (l = 0) or free map, 1 when every endpoint
-lands on a confidently occupied cell.
+lands on a confidently occupied cell. (Leaving endpoints on unknown cells out of the mean, so
+that a candidate shifted back along a corridor gains nothing from pulling newly seen wall
+onto mapped cells, made env2 worse: ATE 0.15-0.3 m instead of 0.02-0.03 m on recorded runs.)
 
 Coarse level: the full (nx, ny, nt) grid of world-frame offsets around the prediction
 (default +-0.5 m in 7 steps per axis, +-0.5 rad in 9 steps: 441 candidates). It gives
@@ -13,6 +15,7 @@ Coarse level: the full (nx, ny, nt) grid of world-frame offsets around the predi
   mode: the ambiguity of the match), margin m = s_best - s_2nd;
 - the spread covariance of the candidates weighted by exp((s_k - s_best) / T) (Olson's
   correlative covariance with temperature T): long along a featureless corridor.
+Exact ties go to the candidate nearest the prediction.
 Fine levels: 3 x 3 x 3 candidates around the current best at a third of the previous step.
 """
 
@@ -150,13 +153,21 @@ def coarse_select_kernel(
   ny = dims[1]
   nt = dims[2]
   ncand = nx * ny * nt
+  # best candidate; exact ties (a featureless direction) go to the candidate nearest the
+  # prediction, so an ambiguous match does not pull the pose to the edge of the window
   kbest = int(0)
   sbest = float(-1.0)
+  dbest = int(1 << 30)
   for k in range(ncand):
     s = scores_in[e, k]
-    if s > sbest:
+    cx = 2 * (k % nx) - (nx - 1)
+    cy = 2 * ((k / nx) % ny) - (ny - 1)
+    ct = 2 * (k / (nx * ny)) - (nt - 1)
+    d = cx * cx + cy * cy + ct * ct
+    if s > sbest or (s == sbest and d < dbest):
       sbest = s
       kbest = k
+      dbest = d
   bx = kbest % nx
   by = (kbest / nx) % ny
   bt = kbest / (nx * ny)

@@ -53,6 +53,11 @@ class SlamConfig:
   hit: float = 1.0
   miss: float = -0.35
   clamp: float = 20.0
+  free_margin: float = 1.0
+  """A hit frees only the cells its beam leaves at least this many cells before its end point: a
+  beam grazing a wall crosses the corners of wall cells just before it hits, and freeing them
+  erodes the walls the matcher aligns to (docs/slam.md: with 0, one env2 run slid 2.9 m along a
+  corridor; with 1, its ATE is 0.023 m)."""
   search_xy: float = 0.5
   """Coarse search half-width in x and y (m)."""
   search_th: float = 0.5
@@ -70,6 +75,11 @@ class SlamConfig:
   """Spread-covariance temperature, in normalized score units."""
   margin_ref: float = 0.1
   """Margin (normalized score) at which the margin factor of the quality saturates."""
+  flat_ratio: float = 0.6
+  """A direction whose spread variance exceeds this fraction of a flat score's (over the coarse
+  window) counts as unobserved by the scan (a featureless corridor)."""
+  unobserved_var: float = 100.0
+  """Variance given to the match along an unobserved direction (m^2 or rad^2: no information)."""
   sd_xy: tuple[float, float] = (0.1, 0.6)
   """Scan-match sd in x, y (m) at quality 1 and 0."""
   sd_th: tuple[float, float] = (0.2, 1.1)
@@ -86,11 +96,57 @@ class SlamConfig:
   capture_graph: bool = True
 
 
+@wp.func
+def _inflate_unobserved(sp: wp.mat33d, var_uniform: wp.vec2d, ratio: wp.float64, big: wp.float64) -> wp.mat33d:
+  """The spread with its unobserved directions inflated: the xy block's eigen-directions (closed
+  form for a symmetric 2x2) and the heading, each compared with ratio * the variance of a flat
+  score over the search window."""
+  a = sp[0, 0]
+  b = sp[0, 1]
+  d = sp[1, 1]
+  half_tr = wp.float64(0.5) * (a + d)
+  disc = wp.sqrt(wp.max(wp.float64(0.25) * (a - d) * (a - d) + b * b, wp.float64(0.0)))
+  l1 = half_tr + disc
+  l2 = half_tr - disc
+  # unit eigenvector of l1: (b, l1 - a), or an axis when b is 0
+  vx = b
+  vy = l1 - a
+  if wp.abs(b) < wp.float64(1.0e-15):
+    vx = wp.float64(1.0)
+    vy = wp.float64(0.0)
+    if d > a:
+      vx = wp.float64(0.0)
+      vy = wp.float64(1.0)
+  nrm = wp.sqrt(vx * vx + vy * vy)
+  vx = vx / nrm
+  vy = vy / nrm
+  lim = ratio * var_uniform[0]
+  if l1 > lim:
+    l1 = big
+  if l2 > lim:
+    l2 = big
+  out = sp
+  out[0, 0] = l1 * vx * vx + l2 * vy * vy
+  out[0, 1] = (l1 - l2) * vx * vy
+  out[1, 0] = out[0, 1]
+  out[1, 1] = l1 * vy * vy + l2 * vx * vx
+  if sp[2, 2] > ratio * var_uniform[1]:
+    out[2, 2] = big
+    out[0, 2] = wp.float64(0.0)
+    out[1, 2] = wp.float64(0.0)
+    out[2, 0] = wp.float64(0.0)
+    out[2, 1] = wp.float64(0.0)
+  return out
+
+
 @wp.kernel
 def _finalize_match_kernel(
   # Model:
   sd_xy: wp.vec2,
   sd_th: wp.vec2,
+  var_uniform: wp.vec2d,
+  flat_ratio: wp.float64,
+  unobserved_var: wp.float64,
   margin_ref: float,
   min_quality: float,
   min_beams: int,
@@ -134,13 +190,17 @@ def _finalize_match_kernel(
   z = best_in[e]
   sxy = wp.float64(sd_xy[1] - q * (sd_xy[1] - sd_xy[0]))
   sth = wp.float64(sd_th[1] - q * (sd_th[1] - sd_th[0]))
+  # A direction in which the candidates' spread approaches that of a flat score over the whole
+  # search window (var_uniform) is not observed by this scan (a featureless corridor): the
+  # window truncates the ambiguity, so the spread is inflated to ``unobserved_var`` there.
+  sp = _inflate_unobserved(spread_in[e], var_uniform, flat_ratio, unobserved_var)
   # world-frame spread -> body frame of the measurement: R^T S R on the xy block
   c = wp.cos(z[2])
   s = wp.sin(z[2])
   zero = wp.float64(0.0)
   one = wp.float64(1.0)
   rot = wp.mat33d(c, -s, zero, s, c, zero, zero, zero, one)
-  spread = wp.transpose(rot) @ spread_in[e] @ rot
+  spread = wp.transpose(rot) @ sp @ rot
   cov = spread + wp.mat33d(sxy * sxy, zero, zero, zero, sxy * sxy, zero, zero, zero, sth * sth)
   meas_out[e, n - 1] = z
   meas_info_out[e, n - 1] = wp.inverse(cov)
@@ -209,6 +269,8 @@ class WarpSlam:
     st = 2 * cfg.search_th / (cfg.steps_th - 1) if cfg.steps_th > 1 else 0.0
     self.coarse_step = (sx, sx, st)
     self.ncand = cfg.steps_xy * cfg.steps_xy * cfg.steps_th
+    # variance of a flat score over the coarse grid: step^2 (n^2 - 1) / 12 per axis
+    self.var_uniform = (sx * sx * (cfg.steps_xy**2 - 1) / 12.0, st * st * (cfg.steps_th**2 - 1) / 12.0)
     L = cfg.window
     dev = self.device
     with wp.ScopedDevice(dev):
@@ -345,6 +407,9 @@ class WarpSlam:
       inputs=[
         wp.vec2(*cfg.sd_xy),
         wp.vec2(*cfg.sd_th),
+        wp.vec2d(*self.var_uniform),
+        wp.float64(cfg.flat_ratio),
+        wp.float64(cfg.unobserved_var),
         cfg.margin_ref,
         cfg.min_quality,
         cfg.min_beams,
@@ -412,6 +477,7 @@ class WarpSlam:
         cfg.hit,
         cfg.miss,
         cfg.clamp,
+        cfg.free_margin,
         self._ranges,
         self.newest,
         self._weight,

@@ -27,10 +27,9 @@ SCRIPT = textwrap.dedent(
   runner.learn(2)
   rank = int(os.environ["RANK"])
   torch.save({"actor": runner.alg.actor.state_dict(), "init": init, "spawn": spawn, "seed": cfg.env.sim.seed,
-              "world_size": runner.gpu_world_size, "env": {k: os.environ.get(k) for k in %r}}, f"{out}/rank{rank}.pt")
+              "world_size": runner.gpu_world_size, "env": {k: os.environ.get(k) for k in __KEYS__}}, f"{out}/rank{rank}.pt")
   """
-  % (list(NO_MULTICAST),)
-)
+).replace("__KEYS__", repr(list(NO_MULTICAST)))
 
 
 def test_two_cpu_ranks_agree_on_parameters(tmp_path):

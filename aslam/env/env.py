@@ -96,17 +96,11 @@ def reset_masked(obj, mask: torch.Tensor, poses: torch.Tensor) -> None:
   """Resets the envs of ``obj`` (a BatchSim or a SLAM backend) where ``mask`` (N,) is true to
   ``poses`` (N, 3), without a host sync where possible.
 
-  Order of preference: ``obj.reset_masked(mask, poses)``; the reset-mask pattern that BatchSim and
-  WarpSlam share (fill ``_reset_mask_t`` / ``_reset_pose_t``, replay ``_reset_graph`` / ``_reset_impl``,
-  which is what their ``reset(ids, poses)`` does after turning ids into a mask); else the protocol's
-  ``reset(ids, poses[ids])`` with one host sync for ``nonzero``.
+  ``obj.reset_masked(mask, poses)`` where it exists (BatchSim, WarpSlam, the toy backend: no host
+  sync), else the protocol's ``reset(ids, poses[ids])`` with one host sync for ``nonzero``.
   """
   if hasattr(obj, "reset_masked"):
     obj.reset_masked(mask, poses)
-  elif all(hasattr(obj, a) for a in ("_reset_mask_t", "_reset_pose_t", "_run", "_reset_graph", "_reset_impl")):
-    obj._reset_mask_t.copy_(mask.to(obj._reset_mask_t.dtype))
-    obj._reset_pose_t.copy_(poses)
-    obj._run(obj._reset_graph, obj._reset_impl)
   else:
     ids = mask.nonzero().squeeze(-1)
     obj.reset(ids, poses[ids])

@@ -24,6 +24,8 @@ import numpy as np
 import torch
 import warp as wp
 
+from aslam.slam.grid import cell_walk, cell_walk_next, lidar_origin
+
 __all__ = [
   "visited_cells",
   "episode_end",
@@ -151,60 +153,26 @@ def _seen_kernel(
   if not (r >= 0.0):
     return
   r = wp.min(r, max_range)
-  x = pose_in[e, 0]
-  y = pose_in[e, 1]
   th = pose_in[e, 2]
-  c = wp.cos(th)
-  s = wp.sin(th)
-  ox = x + c * mount[0] - s * mount[1]
-  oy = y + s * mount[0] + c * mount[1]
+  o = lidar_origin(pose_in[e, 0], pose_in[e, 1], th, mount)
   a = th + angles[b]
   dx = wp.cos(a)
   dy = wp.sin(a)
-  gx = (ox - origin[0]) / res
-  gy = (oy - origin[1]) / res
-  cx = int(wp.floor(gx))
-  cy = int(wp.floor(gy))
+  gx = (o[0] - origin[0]) / res
+  gy = (o[1] - origin[1]) / res
+  wk = cell_walk(gx, gy, dx, dy)
   end_x = int(wp.floor(gx + r * dx / res))
   end_y = int(wp.floor(gy + r * dy / res))
-  step_x = 1
-  if dx < 0.0:
-    step_x = -1
-  step_y = 1
-  if dy < 0.0:
-    step_y = -1
-  big = 1.0e30
-  tdx = big
-  tdy = big
-  tmx = big
-  tmy = big
-  if wp.abs(dx) > 1.0e-9:
-    tdx = wp.abs(1.0 / dx)
-    nx = float(cx + 1) - gx
-    if dx < 0.0:
-      nx = gx - float(cx)
-    tmx = nx * tdx
-  if wp.abs(dy) > 1.0e-9:
-    tdy = wp.abs(1.0 / dy)
-    ny = float(cy + 1) - gy
-    if dy < 0.0:
-      ny = gy - float(cy)
-    tmy = ny * tdy
   h = seen_out.shape[1]
   w = seen_out.shape[2]
   # exactly |end - start|_1 moves of a 4-connected traversal, then the end cell
-  n = wp.abs(end_x - cx) + wp.abs(end_y - cy)
+  n = wp.abs(end_x - wk.cx) + wp.abs(end_y - wk.cy)
   for _ in range(n):
-    if cx >= 0 and cy >= 0 and cx < w and cy < h:
-      seen_out[e, cy, cx] = wp.uint8(1)
-    if tmx < tmy:
-      tmx += tdx
-      cx += step_x
-    else:
-      tmy += tdy
-      cy += step_y
-  if cx >= 0 and cy >= 0 and cx < w and cy < h:
-    seen_out[e, cy, cx] = wp.uint8(1)
+    if wk.cx >= 0 and wk.cy >= 0 and wk.cx < w and wk.cy < h:
+      seen_out[e, wk.cy, wk.cx] = wp.uint8(1)
+    wk = cell_walk_next(wk)
+  if wk.cx >= 0 and wk.cy >= 0 and wk.cx < w and wk.cy < h:
+    seen_out[e, wk.cy, wk.cx] = wp.uint8(1)
 
 
 class SeenCells:

@@ -65,6 +65,19 @@ def hash_seed(seed: wp.int32, world: wp.int32) -> wp.int32:
 
 
 @wp.func
+def beam_ray(qpos: wp.array2d[float], w: int, qadr: wp.vec3i, mount: wp.vec3, angle: float):
+  """Origin and unit direction of the beam at ``angle`` from the heading of world w's robot:
+  the lidar sits at p + R(theta) (mount_x, mount_y) at height mount_z, beams are horizontal."""
+  x = qpos[w, qadr[0]]
+  y = qpos[w, qadr[1]]
+  th = qpos[w, qadr[2]]
+  c = wp.cos(th)
+  s = wp.sin(th)
+  a = th + angle
+  return wp.vec3(x + c * mount[0] - s * mount[1], y + s * mount[0] + c * mount[1], mount[2]), wp.vec3(wp.cos(a), wp.sin(a), 0.0)
+
+
+@wp.func
 def _reading(hit: bool, d: float, rng: wp.uint32, noise_sd: float, resolution: float, rmin: float, rmax: float) -> float:
   if not hit or d > rmax:
     return rmax
@@ -99,14 +112,7 @@ def _scan_mesh(
   w, b = wp.tid()
   if mask_in[w] == 0:
     return
-  x = qpos_in[w, qadr[0]]
-  y = qpos_in[w, qadr[1]]
-  th = qpos_in[w, qadr[2]]
-  c = wp.cos(th)
-  s = wp.sin(th)
-  origin = wp.vec3(x + c * mount[0] - s * mount[1], y + s * mount[0] + c * mount[1], mount[2])
-  a = th + angles[b]
-  direction = wp.vec3(wp.cos(a), wp.sin(a), 0.0)
+  origin, direction = beam_ray(qpos_in, w, qadr, mount, angles[b])
   q = wp.mesh_query_ray(mesh, origin, direction, rmax * 2.0)
   d = float(-1.0)
   if q.result:
@@ -129,14 +135,9 @@ def _ray_setup(
   vec_out: wp.array2d[wp.vec3],
 ):
   w, b = wp.tid()
-  x = qpos_in[w, qadr[0]]
-  y = qpos_in[w, qadr[1]]
-  th = qpos_in[w, qadr[2]]
-  c = wp.cos(th)
-  s = wp.sin(th)
-  pnt_out[w, b] = wp.vec3(x + c * mount[0] - s * mount[1], y + s * mount[0] + c * mount[1], mount[2])
-  a = th + angles[b]
-  vec_out[w, b] = wp.vec3(wp.cos(a), wp.sin(a), 0.0)
+  origin, direction = beam_ray(qpos_in, w, qadr, mount, angles[b])
+  pnt_out[w, b] = origin
+  vec_out[w, b] = direction
 
 
 @wp.kernel

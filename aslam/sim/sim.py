@@ -20,6 +20,7 @@ from aslam.lidar import Lidar, LidarConfig
 from aslam.scenes.registry import compose_scene
 from aslam.sim import kernels as K
 from aslam.sim.spawn import spawn_candidates
+from aslam.warp_util import GraphRunner, torch_device
 
 __all__ = ["SimConfig", "BatchSim", "SimOverflowError", "default_device"]
 
@@ -77,7 +78,7 @@ class SimConfig:
   """On CUDA, capture step and reset as CUDA graphs."""
 
 
-class BatchSim:
+class BatchSim(GraphRunner):
   """Batched simulator. See the module docstring; outputs are torch views:
 
   - ``ranges`` (N, n_beams) lidar readings, ``true_dist`` (N, n_beams) before noise (-1 no hit)
@@ -101,7 +102,7 @@ class BatchSim:
     self.cfg = cfg
     self.device = cfg.device or default_device()
     self.wp_device = wp.get_device(self.device)
-    self.torch_device = torch.device("cuda", self.wp_device.ordinal) if self.wp_device.is_cuda else torch.device("cpu")
+    self.torch_device = torch_device(self.device)
     self.nworld = n = cfg.num_worlds
     self.mjm, self.robot = compose_scene(
       cfg.scene, timestep=cfg.control_dt / cfg.substeps, solver_iterations=cfg.solver_iterations, ls_iterations=cfg.ls_iterations
@@ -175,12 +176,8 @@ class BatchSim:
     wp.synchronize_device(self.device)
     with wp.ScopedDevice(self.device):
       self._step_impl()  # load modules before capture
-      with wp.ScopedCapture(self.device) as cap:
-        self._step_impl()
-      self._step_graph = cap.graph
-      with wp.ScopedCapture(self.device) as cap:
-        self._reset_impl()
-      self._reset_graph = cap.graph
+    self._step_graph = self._capture(self._step_impl)
+    self._reset_graph = self._capture(self._reset_impl)
     wp.synchronize_device(self.device)
     self.reset()
 
@@ -252,16 +249,6 @@ class BatchSim:
     )
     self.lidar.scan(d.qpos, self._reset_mask, self._counter)
 
-  def _run(self, graph, impl) -> None:
-    if graph is not None:
-      wp.capture_launch(graph, stream=wp.stream_from_torch(torch.cuda.current_stream(self.torch_device)))
-    elif self.wp_device.is_cuda:
-      with wp.ScopedDevice(self.device), wp.ScopedStream(wp.stream_from_torch(torch.cuda.current_stream(self.torch_device))):
-        impl()
-    else:
-      with wp.ScopedDevice(self.device):
-        impl()
-
   # --- public API ---------------------------------------------------------------------------
 
   def step(self, v: torch.Tensor | float, w: torch.Tensor | float | None = None) -> None:
@@ -292,20 +279,7 @@ class BatchSim:
     env_ids = torch.as_tensor(env_ids, device=self.torch_device).long().reshape(-1)
     if poses is None:
       poses = self.sample_spawn(len(env_ids))
-    poses = torch.as_tensor(poses, dtype=torch.float32, device=self.torch_device).reshape(-1, 3)
-    if len(poses) != len(env_ids):
-      raise ValueError(f"reset: {len(env_ids)} env ids but {len(poses)} poses")
-    self._reset_mask_t.zero_()
-    self._reset_mask_t[env_ids] = 1
-    self._reset_pose_t[env_ids] = poses
-    self._run(self._reset_graph, self._reset_impl)
-
-  def reset_masked(self, mask: torch.Tensor, poses: torch.Tensor) -> None:
-    """Resets the worlds where ``mask`` (N,) is nonzero to ``poses`` (N, 3) (rows of the other
-    worlds are ignored). No host synchronization: for auto-reset inside a training loop."""
-    self._reset_mask_t.copy_(torch.as_tensor(mask, device=self.torch_device).to(self._reset_mask_t.dtype))
-    self._reset_pose_t.copy_(torch.as_tensor(poses, dtype=torch.float32, device=self.torch_device))
-    self._run(self._reset_graph, self._reset_impl)
+    self._reset_ids(env_ids, poses)
 
   def check(self) -> None:
     """Raises SimOverflowError if a buffer overflowed since the last check (one readback)."""

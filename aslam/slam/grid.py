@@ -22,6 +22,67 @@ def lidar_origin(x: float, y: float, th: float, mount: wp.vec3) -> wp.vec2:
   return wp.vec2(x + c * mount[0] - s * mount[1], y + s * mount[0] + c * mount[1])
 
 
+@wp.struct
+class CellWalk:
+  """State of an Amanatides-Woo traversal of a grid (coordinates in cells)."""
+
+  cx: int
+  cy: int
+  step_x: int
+  step_y: int
+  tdx: float
+  """Ray length (in cells) between two x cell boundaries."""
+  tdy: float
+  tmx: float
+  """Ray length (in cells) to the next x cell boundary."""
+  tmy: float
+
+
+@wp.func
+def cell_walk(gx: float, gy: float, dx: float, dy: float) -> CellWalk:
+  """A traversal from grid point (gx, gy) along the unit direction (dx, dy)."""
+  wk = CellWalk()
+  wk.cx = int(wp.floor(gx))
+  wk.cy = int(wp.floor(gy))
+  wk.step_x = 1
+  if dx < 0.0:
+    wk.step_x = -1
+  wk.step_y = 1
+  if dy < 0.0:
+    wk.step_y = -1
+  big = 1.0e30
+  wk.tdx = big
+  wk.tdy = big
+  wk.tmx = big
+  wk.tmy = big
+  if wp.abs(dx) > 1.0e-9:
+    wk.tdx = wp.abs(1.0 / dx)
+    nx = float(wk.cx + 1) - gx
+    if dx < 0.0:
+      nx = gx - float(wk.cx)
+    wk.tmx = nx * wk.tdx
+  if wp.abs(dy) > 1.0e-9:
+    wk.tdy = wp.abs(1.0 / dy)
+    ny = float(wk.cy + 1) - gy
+    if dy < 0.0:
+      ny = gy - float(wk.cy)
+    wk.tmy = ny * wk.tdy
+  return wk
+
+
+@wp.func
+def cell_walk_next(wk: CellWalk) -> CellWalk:
+  """The traversal moved into the next cell the ray enters."""
+  out = wk
+  if wk.tmx < wk.tmy:
+    out.tmx = wk.tmx + wk.tdx
+    out.cx = wk.cx + wk.step_x
+  else:
+    out.tmy = wk.tmy + wk.tdy
+    out.cy = wk.cy + wk.step_y
+  return out
+
+
 @wp.func
 def _add_clamped(logodds: wp.array3d[float], e: int, i: int, j: int, delta: float, clamp: float):
   old = wp.atomic_add(logodds, e, i, j, delta)
@@ -69,37 +130,11 @@ def integrate_kernel(
   # grid coordinates in cells
   gx = (o[0] - origin[0]) / res
   gy = (o[1] - origin[1]) / res
-  ex = gx + r * dx / res
-  ey = gy + r * dy / res
   h = logodds_out.shape[1]
   wd = logodds_out.shape[2]
-  cx = int(wp.floor(gx))
-  cy = int(wp.floor(gy))
-  end_x = int(wp.floor(ex))
-  end_y = int(wp.floor(ey))
-  step_x = 1
-  if dx < 0.0:
-    step_x = -1
-  step_y = 1
-  if dy < 0.0:
-    step_y = -1
-  big = 1.0e30
-  tdx = big
-  tdy = big
-  tmx = big
-  tmy = big
-  if wp.abs(dx) > 1.0e-9:
-    tdx = wp.abs(1.0 / dx)
-    nxt = float(cx + 1) - gx
-    if dx < 0.0:
-      nxt = gx - float(cx)
-    tmx = nxt * tdx
-  if wp.abs(dy) > 1.0e-9:
-    tdy = wp.abs(1.0 / dy)
-    nyt = float(cy + 1) - gy
-    if dy < 0.0:
-      nyt = gy - float(cy)
-    tmy = nyt * tdy
+  end_x = int(wp.floor(gx + r * dx / res))
+  end_y = int(wp.floor(gy + r * dy / res))
+  wk = cell_walk(gx, gy, dx, dy)
   max_cells = int(r / res) * 2 + 4
   # a hit frees only the cells the beam leaves at least ``free_margin`` (cells) before its end:
   # at grazing incidence a beam crosses the corners of wall cells just before it hits the wall,
@@ -108,18 +143,13 @@ def integrate_kernel(
   if is_hit:
     free_until = r / res - free_margin
   for _ in range(max_cells):
-    if cx == end_x and cy == end_y:
+    if wk.cx == end_x and wk.cy == end_y:
       break
-    if wp.min(tmx, tmy) > free_until:
+    if wp.min(wk.tmx, wk.tmy) > free_until:
       break
-    if cx >= 0 and cy >= 0 and cx < wd and cy < h:
-      _add_clamped(logodds_out, e, cy, cx, w * miss, clamp)
-    if tmx < tmy:
-      tmx += tdx
-      cx += step_x
-    else:
-      tmy += tdy
-      cy += step_y
+    if wk.cx >= 0 and wk.cy >= 0 and wk.cx < wd and wk.cy < h:
+      _add_clamped(logodds_out, e, wk.cy, wk.cx, w * miss, clamp)
+    wk = cell_walk_next(wk)
   if is_hit and end_x >= 0 and end_y >= 0 and end_x < wd and end_y < h:
     _add_clamped(logodds_out, e, end_y, end_x, w * hit, clamp)
 

@@ -34,6 +34,7 @@ import warp as wp
 from aslam.slam import grid as G
 from aslam.slam import matching as M
 from aslam.slam import window as W
+from aslam.warp_util import GraphRunner, torch_device
 
 __all__ = ["SlamConfig", "WarpSlam"]
 
@@ -229,7 +230,7 @@ def _newest_kernel(
       cov_out[e, i, j] = float(c[i, j])
 
 
-class WarpSlam:
+class WarpSlam(GraphRunner):
   """Batched fixed-lag SLAM implementing ``aslam.slam.SlamBackend``.
 
   Outputs (torch views, written in place): ``pose`` (N, 3), ``cov`` (N, 3, 3),
@@ -255,7 +256,7 @@ class WarpSlam:
     self.num_envs = n = num_envs
     self.device = device or default_device()
     self.wp_device = wp.get_device(self.device)
-    self.torch_device = torch.device("cuda", self.wp_device.ordinal) if self.wp_device.is_cuda else torch.device("cpu")
+    self.torch_device = torch_device(self.device)
     self.min_range, self.max_range = float(min_range), float(max_range)
     h, w = cfg.grid_size
     if cfg.grid_origin is None:
@@ -338,25 +339,10 @@ class WarpSlam:
     then resets every env."""
     self._run(None, self._step_impl)
     wp.synchronize_device(self.device)
-    with wp.ScopedDevice(self.device):
-      with wp.ScopedCapture(self.device) as cap:
-        self._reset_impl()
-      self._reset_graph = cap.graph
-      with wp.ScopedCapture(self.device) as cap:
-        self._step_impl()
-      self._step_graph = cap.graph
+    self._reset_graph = self._capture(self._reset_impl)
+    self._step_graph = self._capture(self._step_impl)
     wp.synchronize_device(self.device)
     self.reset(torch.arange(self.num_envs, device=self.torch_device), torch.zeros(self.num_envs, 3, device=self.torch_device))
-
-  def _run(self, graph, impl) -> None:
-    if graph is not None:
-      wp.capture_launch(graph, stream=wp.stream_from_torch(torch.cuda.current_stream(self.torch_device)))
-    elif self.wp_device.is_cuda:
-      with wp.ScopedDevice(self.device), wp.ScopedStream(wp.stream_from_torch(torch.cuda.current_stream(self.torch_device))):
-        impl()
-    else:
-      with wp.ScopedDevice(self.device):
-        impl()
 
   # --- stages (each a few launches) ---------------------------------------------------------
 
@@ -508,20 +494,7 @@ class WarpSlam:
 
   def reset(self, env_ids: torch.Tensor, poses: torch.Tensor) -> None:
     """Starts envs ``env_ids`` at known ``poses`` (k, 3): empty map, one-pose window."""
-    env_ids = torch.as_tensor(env_ids, device=self.torch_device).long().reshape(-1)
-    poses = torch.as_tensor(poses, dtype=torch.float32, device=self.torch_device).reshape(-1, 3)
-    if len(poses) != len(env_ids):
-      raise ValueError(f"reset: {len(env_ids)} env ids but {len(poses)} poses")
-    self._reset_mask_t.zero_()
-    self._reset_mask_t[env_ids] = 1
-    self._reset_pose_t[env_ids] = poses
-    self._run(self._reset_graph, self._reset_impl)
-
-  def reset_masked(self, mask: torch.Tensor, poses: torch.Tensor) -> None:
-    """Resets the envs where ``mask`` (N,) is nonzero to ``poses`` (N, 3), without a host sync."""
-    self._reset_mask_t.copy_(torch.as_tensor(mask, device=self.torch_device).to(self._reset_mask_t.dtype))
-    self._reset_pose_t.copy_(torch.as_tensor(poses, dtype=torch.float32, device=self.torch_device))
-    self._run(self._reset_graph, self._reset_impl)
+    self._reset_ids(env_ids, poses)
 
   def step(self, scans: torch.Tensor, odometry: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """One control step for every env; returns torch views (pose (N, 3), cov (N, 3, 3))."""

@@ -44,6 +44,19 @@ def _prior_lin(x: wp.vec3d, mean: wp.vec3d, info: wp.mat33d, h: wp.mat33d, g: wp
   return h + jtw @ j, g + jtw @ r, wp.float64(0.5) * wp.dot(r, info @ r)
 
 
+@wp.func
+def _between_lin(xp: wp.vec3d, x: wp.vec3d, odo: wp.vec3d, w: wp.mat33d):
+  """BetweenFactorPose2: r = Log(odo^-1 xp^-1 x), J1 = -Jr^-1(r) Ad(d^-1), J2 = Jr^-1(r) with
+  d = xp^-1 x; returns (J1'WJ1, J1'WJ2, J2'WJ2, J1'Wr, J2'Wr, cost)."""
+  dd = between(xp, x)
+  r = logmap(between(odo, dd))
+  jb = right_jacobian_inv(r)
+  j1 = -(jb @ adjoint(inverse(dd)))
+  j1tw = wp.transpose(j1) @ w
+  j2tw = wp.transpose(jb) @ w
+  return j1tw @ j1, j1tw @ jb, j2tw @ jb, j1tw @ r, j2tw @ r, wp.float64(0.5) * wp.dot(r, w @ r)
+
+
 @wp.kernel
 def linearize_kernel(
   # Model:
@@ -98,20 +111,13 @@ def linearize_kernel(
       g_out[e, i] = g
       cost += c
     if i > 0:
-      xp = pose_in[e, i - 1]
-      dd = between(xp, x)
-      r = logmap(between(odo_in[e, i], dd))
-      jb = right_jacobian_inv(r)
-      j1 = -(jb @ adjoint(inverse(dd)))
-      w = odo_info_in[e, i]
-      j1tw = wp.transpose(j1) @ w
-      j2tw = wp.transpose(jb) @ w
-      hd_out[e, i - 1] = hd_out[e, i - 1] + j1tw @ j1
-      hd_out[e, i] = hd_out[e, i] + j2tw @ jb
-      ho_out[e, i] = j1tw @ jb
-      g_out[e, i - 1] = g_out[e, i - 1] + j1tw @ r
-      g_out[e, i] = g_out[e, i] + j2tw @ r
-      cost += wp.float64(0.5) * wp.dot(r, w @ r)
+      h11, h12, h22, g1, g2, c = _between_lin(pose_in[e, i - 1], x, odo_in[e, i], odo_info_in[e, i])
+      hd_out[e, i - 1] = hd_out[e, i - 1] + h11
+      hd_out[e, i] = hd_out[e, i] + h22
+      ho_out[e, i] = h12
+      g_out[e, i - 1] = g_out[e, i - 1] + g1
+      g_out[e, i] = g_out[e, i] + g2
+      cost += c
   cost_out[e] = cost
 
 
@@ -212,16 +218,9 @@ def advance_kernel(
       if meas_ok_io[e, 0] != 0:
         h00, g0, c = _prior_lin(x0, meas_io[e, 0], meas_info_io[e, 0], h00, g0)
       # odometry x0 -> x1
-      dd = between(x0, x1)
-      r = logmap(between(odo_io[e, 1], dd))
-      jb = right_jacobian_inv(r)
-      j1 = -(jb @ adjoint(inverse(dd)))
-      w = odo_info_io[e, 1]
-      h00 = h00 + wp.transpose(j1) @ w @ j1
-      h01 = wp.transpose(j1) @ w @ jb
-      h11 = wp.transpose(jb) @ w @ jb
-      g0 = g0 + wp.transpose(j1) @ w @ r
-      g1 = wp.transpose(jb) @ w @ r
+      ha, h01, h11, ga, g1, c = _between_lin(x0, x1, odo_io[e, 1], odo_info_io[e, 1])
+      h00 = h00 + ha
+      g0 = g0 + ga
       k = wp.transpose(h01) @ wp.inverse(h00)
       lam = h11 - k @ h01
       prior_mean_io[e] = x1

@@ -1,0 +1,64 @@
+"""Running Warp launch sequences from torch code: captured graphs on the caller's stream."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+import warp as wp
+
+__all__ = ["GraphRunner", "torch_device"]
+
+
+def torch_device(device: str) -> torch.device:
+  """The torch device of a Warp device name ('cpu', 'cuda:0', ...)."""
+  d = wp.get_device(device)
+  return torch.device("cuda", d.ordinal) if d.is_cuda else torch.device("cpu")
+
+
+class GraphRunner:
+  """Base of the batched stages (BatchSim, WarpSlam): runs a launch sequence as its captured CUDA
+  graph on the caller's current torch stream (so torch ops before and after are ordered with
+  it, no extra synchronization), eagerly on that stream before capture, or plainly on the CPU.
+
+  Subclasses set ``device``, ``wp_device``, ``torch_device`` and, for ``reset_masked``,
+  ``_reset_mask_t`` (N,), ``_reset_pose_t`` (N, 3), ``_reset_graph`` and ``_reset_impl``.
+  """
+
+  device: str
+  wp_device: wp.context.Device
+  torch_device: torch.device
+
+  def _run(self, graph, impl: Callable[[], None]) -> None:
+    if graph is not None:
+      wp.capture_launch(graph, stream=wp.stream_from_torch(torch.cuda.current_stream(self.torch_device)))
+    elif self.wp_device.is_cuda:
+      with wp.ScopedDevice(self.device), wp.ScopedStream(wp.stream_from_torch(torch.cuda.current_stream(self.torch_device))):
+        impl()
+    else:
+      with wp.ScopedDevice(self.device):
+        impl()
+
+  def _capture(self, impl: Callable[[], None]):
+    """A CUDA graph of ``impl`` (every module it launches must already be loaded)."""
+    with wp.ScopedDevice(self.device), wp.ScopedCapture(self.device) as cap:
+      impl()
+    return cap.graph
+
+  def _reset_ids(self, env_ids: torch.Tensor, poses: torch.Tensor) -> None:
+    """Resets envs ``env_ids`` to ``poses`` (k, 3) through the reset mask."""
+    env_ids = torch.as_tensor(env_ids, device=self.torch_device).long().reshape(-1)
+    poses = torch.as_tensor(poses, dtype=torch.float32, device=self.torch_device).reshape(-1, 3)
+    if len(poses) != len(env_ids):
+      raise ValueError(f"reset: {len(env_ids)} env ids but {len(poses)} poses")
+    self._reset_mask_t.zero_()
+    self._reset_mask_t[env_ids] = 1
+    self._reset_pose_t[env_ids] = poses
+    self._run(self._reset_graph, self._reset_impl)
+
+  def reset_masked(self, mask: torch.Tensor, poses: torch.Tensor) -> None:
+    """Resets the envs where ``mask`` (N,) is nonzero to ``poses`` (N, 3) (rows of the other envs
+    are ignored). No host synchronization: for auto-reset inside a training loop."""
+    self._reset_mask_t.copy_(torch.as_tensor(mask, device=self.torch_device).to(self._reset_mask_t.dtype))
+    self._reset_pose_t.copy_(torch.as_tensor(poses, dtype=torch.float32, device=self.torch_device))
+    self._run(self._reset_graph, self._reset_impl)

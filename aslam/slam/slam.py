@@ -290,6 +290,19 @@ class WarpSlam(GraphRunner):
       self.meas_ok = z(n, L, dtype=int)
       self.odo = z(n, L, dtype=wp.vec3d)
       self.odo_info = z(n, L, dtype=wp.mat33d)
+      # the window, in the argument order of advance_kernel and linearize_kernel
+      self._window_state = [
+        self.count,
+        self.win_pose,
+        self.prior_mean,
+        self.prior_info,
+        self.prior_grad,
+        self.meas,
+        self.meas_info,
+        self.meas_ok,
+        self.odo,
+        self.odo_info,
+      ]
       # scratch
       self.hd = z(n, L, dtype=wp.mat33d)
       self.ho = z(n, L, dtype=wp.mat33d)
@@ -352,18 +365,7 @@ class WarpSlam(GraphRunner):
       W.advance_kernel,
       dim=self.num_envs,
       inputs=[self.mode, cfg.window, self.anchor_info, wp.vec4d(*cfg.odom_sd), self._odom],
-      outputs=[
-        self.count,
-        self.win_pose,
-        self.prior_mean,
-        self.prior_info,
-        self.prior_grad,
-        self.meas,
-        self.meas_info,
-        self.meas_ok,
-        self.odo,
-        self.odo_info,
-      ],
+      outputs=self._window_state,
     )
 
   def _match(self) -> None:
@@ -413,19 +415,7 @@ class WarpSlam(GraphRunner):
     wp.launch(
       W.linearize_kernel,
       dim=self.num_envs,
-      inputs=[
-        self.mode,
-        self.count,
-        self.win_pose,
-        self.prior_mean,
-        self.prior_info,
-        self.prior_grad,
-        self.meas,
-        self.meas_info,
-        self.meas_ok,
-        self.odo,
-        self.odo_info,
-      ],
+      inputs=[self.mode, *self._window_state],
       outputs=[self.hd, self.ho, self.g, self.cost],
     )
 

@@ -169,13 +169,12 @@ def wavefront_reference(src: torch.Tensor, cost: torch.Tensor, max_iters: int | 
 
 
 @wp.func
-def _relax(d: wp.array3d[float], cost: wp.array3d[float], e: int, i: int, j: int, h: int, w: int) -> int:
-  """d[e, i, j] = min over the 8 neighbours n of d[n] + |step| cost[e, i, j]; returns 1 if it fell."""
-  c = cost[e, i, j]
-  if not wp.isfinite(c):
-    return 0
-  old = d[e, i, j]
-  best = old
+def _best_neighbour(field: wp.array3d[float], e: int, i: int, j: int, h: int, w: int, c: float):
+  """The smallest field[n] + |step| c over the 8 neighbours n of (i, j) (field[n] alone where c is
+  not finite) and that neighbour's (row, column); (1e30, i, j) when there is none."""
+  best = wp.float32(1.0e30)
+  bi = i
+  bj = j
   for dy in range(-1, 2):
     for dx in range(-1, 2):
       y = i + dy
@@ -184,7 +183,25 @@ def _relax(d: wp.array3d[float], cost: wp.array3d[float], e: int, i: int, j: int
         ln = 1.0
         if dy != 0 and dx != 0:
           ln = 1.41421356
-        best = wp.min(best, d[e, y, x] + ln * c)
+        score = field[e, y, x] + ln * c
+        if not wp.isfinite(c):
+          score = field[e, y, x]
+        if score < best:
+          best = score
+          bi = y
+          bj = x
+  return best, bi, bj
+
+
+@wp.func
+def _relax(d: wp.array3d[float], cost: wp.array3d[float], e: int, i: int, j: int, h: int, w: int) -> int:
+  """d[e, i, j] = min over the 8 neighbours n of d[n] + |step| cost[e, i, j]; returns 1 if it fell."""
+  c = cost[e, i, j]
+  if not wp.isfinite(c):
+    return 0
+  old = d[e, i, j]
+  cand, bi, bj = _best_neighbour(d, e, i, j, h, w, c)
+  best = wp.min(old, cand)
   if best < old - 1.0e-6:
     d[e, i, j] = best
     return 1
@@ -233,28 +250,8 @@ def _descend_kernel(field: wp.array3d[float], cost: wp.array3d[float], steps: in
   w = field.shape[2]
   for _ in range(steps):
     here = field[e, i, j]
-    c = cost[e, i, j]
-    best = wp.float32(1.0e30)
-    bi = i
-    bj = j
-    bv = here
-    for dy in range(-1, 2):
-      for dx in range(-1, 2):
-        y = i + dy
-        x = j + dx
-        if (dy != 0 or dx != 0) and y >= 0 and y < h and x >= 0 and x < w:
-          ln = 1.0
-          if dy != 0 and dx != 0:
-            ln = 1.41421356
-          v = field[e, y, x]
-          score = v + ln * c
-          if not wp.isfinite(c):
-            score = v
-          if score < best:
-            best = score
-            bi = y
-            bj = x
-            bv = v
+    best, bi, bj = _best_neighbour(field, e, i, j, h, w, cost[e, i, j])
+    bv = field[e, bi, bj]
     if not (bv < here - 1.0e-6):
       break
     i = bi

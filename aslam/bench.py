@@ -113,15 +113,23 @@ def _bench_sim_variant(cfg, name: str, reps: int) -> list[_Row]:
   return rows
 
 
-def bench_slam(sizes, scene: str, device: str, reps: int, modes=("anchor",)) -> list[_Row]:
+SLAM_VARIANTS = {
+  "anchor": {"mode": "anchor"},
+  "marginalize": {"mode": "marginalize"},
+  "anchor, nearest coarse": {"mode": "anchor", "coarse_lookup": "nearest"},
+}
+"""Named SlamConfig overrides compared by ``bench --what slam``."""
+
+
+def bench_slam(sizes, scene: str, device: str, reps: int, variants=("anchor",)) -> list[_Row]:
   from aslam.sim import BatchSim, SimConfig
   from aslam.slam import SlamConfig, WarpSlam
 
   rows = []
   for n in sizes:
-    for mode in modes:
+    for mode in variants:
       sim = BatchSim(SimConfig(scene=scene, num_worlds=n, device=device, spawn_margin=0.3))
-      slam = WarpSlam(SlamConfig(mode=mode), n, sim.lidar.angles_np, sim.robot.lidar_pos, device=device)
+      slam = WarpSlam(SlamConfig(**SLAM_VARIANTS[mode]), n, sim.lidar.angles_np, sim.robot.lidar_pos, device=device)
       slam.reset(torch.arange(n, device=sim.torch_device), sim.pose.clone())
       for _ in range(30):
         _drive(sim, 1)
@@ -143,15 +151,15 @@ def bench_slam(sizes, scene: str, device: str, reps: int, modes=("anchor",)) -> 
   return rows
 
 
-def slam_accuracy(scene: str, device: str, n: int = 64, steps: int = 600, seed: int = 0) -> dict:
-  """ATE of the Warp SLAM and Pearson corr(position error, U shifted by the best lag) under a
-  scripted wandering policy."""
+def slam_accuracy(scene: str, device: str, n: int = 64, steps: int = 600, seed: int = 0, slam_cfg=None) -> dict:
+  """ATE of the Warp SLAM (``slam_cfg``, default SlamConfig()) and Pearson corr(position error, U
+  shifted by the best lag) under a scripted wandering policy."""
   from aslam.sim import BatchSim, SimConfig
   from aslam.slam import SlamConfig, WarpSlam
   from aslam.uncertainty import u_fixed
 
   sim = BatchSim(SimConfig(scene=scene, num_worlds=n, device=device, seed=seed, spawn_margin=0.3))
-  slam = WarpSlam(SlamConfig(), n, sim.lidar.angles_np, sim.robot.lidar_pos, device=device)
+  slam = WarpSlam(slam_cfg or SlamConfig(), n, sim.lidar.angles_np, sim.robot.lidar_pos, device=device)
   slam.reset(torch.arange(n, device=sim.torch_device), sim.pose.clone())
   errs, us, cols = [], [], []
   for k in range(steps):
@@ -217,6 +225,7 @@ def bench(
     "5 substeps, mjwarp rays + bvh",
     "5 substeps, sap_tile broadphase",
   ),
+  slam_variants: tuple[str, ...] = ("anchor", "marginalize", "anchor, nearest coarse"),
   accuracy_envs: int = 64,
   out: Path | None = None,
 ) -> None:
@@ -229,6 +238,7 @@ def bench(
     device: warp device (default: CUDA if present).
     reps: replays per timed batch.
     sim_variants: simulator variants to compare.
+    slam_variants: SLAM variants to compare (keys of ``SLAM_VARIANTS``); the accuracy run covers each.
     accuracy_envs: envs for the SLAM accuracy run.
     out: optional JSON file for the raw numbers.
   """
@@ -244,16 +254,22 @@ def bench(
     _print_table(f"simulator ({scene})", rows)
     results["sim"] = [r.__dict__ for r in rows]
   if what in ("slam", "all"):
-    rows = bench_slam(sizes, scene, device, reps, modes=("anchor", "marginalize"))
+    rows = bench_slam(sizes, scene, device, reps, variants=slam_variants)
     _print_table(f"Warp SLAM ({scene})", rows)
     results["slam"] = [r.__dict__ for r in rows]
   if what in ("accuracy", "all"):
-    acc = slam_accuracy(scene, device, n=accuracy_envs)
-    print(
-      f"\nSLAM accuracy ({scene}, {acc['envs']} envs without collision, {acc['steps']} steps, wander policy): "
-      f"ATE RMSE {acc['ate_rmse_m']:.4f} m, Pearson corr(error, U shifted by {acc['best_lag']} steps) = {acc['pearson']:.3f}, mean U {acc['mean_u']:.3f}"
-    )
-    results["accuracy"] = acc
+    from aslam.slam import SlamConfig
+
+    results["accuracy"] = {}
+    for name in slam_variants:
+      acc = slam_accuracy(scene, device, n=accuracy_envs, slam_cfg=SlamConfig(**SLAM_VARIANTS[name]))
+      print(
+        f"\nSLAM accuracy [{name}] ({scene}, {acc['envs']} envs without collision, {acc['steps']} steps, wander policy): "
+        f"ATE RMSE {acc['ate_rmse_m']:.4f} m, Pearson corr(error, U shifted by {acc['best_lag']} steps) = {acc['pearson']:.3f}, "
+        f"mean U {acc['mean_u']:.3f}",
+        flush=True,
+      )
+      results["accuracy"][name] = acc
   if out is not None:
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(results, indent=1))

@@ -43,14 +43,27 @@ class UncertaintyConfig:
 
 
 def log_d_optimality(cov: torch.Tensor) -> torch.Tensor:
-  """log det(Sigma)^(1/3) of (..., 3, 3) covariances; non-finite or non-PD input gives +inf-like
-  large values (treated as 'very uncertain')."""
+  """log det(Sigma)^(1/3) of (..., 3, 3) covariances; non-finite or non-PD input gives 1e3
+  (treated as 'very uncertain').
+
+  Closed form in float64 on the symmetric part S = [[a, b, c], [b, d, e], [c, e, f]]:
+  det S = a (d f - e^2) - b (b f - c e) + c (b e - c d), and S is positive definite iff its
+  leading principal minors a, a d - b^2 and det S are all > 0 (Sylvester's criterion).
+  About twenty element-wise kernels and no batched LU: ``torch.linalg.slogdet`` on a batch of
+  3 x 3 matrices was most of a training step's reward stage on the GPU.
+  """
   cov = torch.as_tensor(cov)
-  sym = 0.5 * (cov + cov.transpose(-1, -2))
-  sign, logdet = torch.linalg.slogdet(sym.double())
-  bad = (sign <= 0) | ~torch.isfinite(logdet) | ~torch.isfinite(sym.double()).all(-1).all(-1)
-  out = logdet / 3.0
-  out = torch.where(bad, torch.full_like(out, 1e3), out)
+  if cov.shape[-2:] != (3, 3):
+    raise ValueError(f"log_d_optimality takes (..., 3, 3) covariances, got shape {tuple(cov.shape)}")
+  m = cov.double()
+  a, d, f = m[..., 0, 0], m[..., 1, 1], m[..., 2, 2]
+  b = 0.5 * (m[..., 0, 1] + m[..., 1, 0])
+  c = 0.5 * (m[..., 0, 2] + m[..., 2, 0])
+  e = 0.5 * (m[..., 1, 2] + m[..., 2, 1])
+  minor2 = a * d - b * b
+  det = a * (d * f - e * e) - b * (b * f - c * e) + c * (b * e - c * d)
+  ok = (a > 0) & (minor2 > 0) & (det > 0) & torch.isfinite(det)
+  out = torch.where(ok, torch.log(torch.where(ok, det, torch.ones_like(det))) / 3.0, torch.full_like(det, 1e3))
   return out.to(cov.dtype if cov.is_floating_point() else torch.float32)
 
 

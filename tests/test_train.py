@@ -79,6 +79,12 @@ def test_two_iterations_checkpoint_then_resume(tmp_path: Path):
   # the weights moved on from model_2 (one more PPO update)
   w2, w3 = ck["actor_state_dict"]["mlp.0.weight"], ck3["actor_state_dict"]["mlp.0.weight"]
   assert not torch.equal(w2, w3)
+  # a wall-clock limit stops the run early, checkpointing where it stopped (5 asked, 1 run)
+  train(dataclasses.replace(base, resume="latest", iterations=5, time_limit_min=1e-6))
+  assert torch.load(run / "model_4.pt", weights_only=False)["iter"] == 4
+  assert not (run / "model_5.pt").exists()
+  with pytest.raises(ValueError, match="time_limit_min"):
+    train(dataclasses.replace(base, iterations=1, time_limit_min=-1.0))
   # an incompatible resume is refused with the reason
   with pytest.raises(ValueError, match="variant"):
     train(dataclasses.replace(base, resume=str(run / "model_3.pt"), iterations=1, variant="exploratory"))

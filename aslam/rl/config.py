@@ -85,6 +85,9 @@ class TrainConfig:
   """PPO iterations to run in this invocation (a resumed run adds them to the checkpoint's count)."""
   steps_per_env: int = 512
   """Rollout length per env per iteration."""
+  time_limit_min: float = 0.0
+  """Stop (checkpointing as at the end) before an iteration that would end past this many minutes
+  of training; 0: no limit, run all ``iterations``."""
   save_interval: int = 50
   """Write model_<it>.pt every this many iterations (and always at the end)."""
   log_root: str = "runs"
@@ -127,6 +130,8 @@ def resolve(cfg: TrainConfig, device: str | None = None) -> TrainConfig:
   num_envs = cfg.num_envs if cfg.num_envs is not None else (4096 if str(device).startswith("cuda") else 4)
   if num_envs < 1:
     raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+  if not cfg.time_limit_min >= 0:
+    raise ValueError(f"time_limit_min must be >= 0 (0: no limit), got {cfg.time_limit_min}")
   sim = dataclasses.replace(cfg.env.sim, scene=cfg.scene, num_worlds=num_envs, seed=seed, device=device)
   toy = dataclasses.replace(cfg.env.toy_slam, seed=seed)
   env = dataclasses.replace(cfg.env, sim=sim, toy_slam=toy, variant=cfg.variant)

@@ -99,8 +99,14 @@ class AslamRunner(OnPolicyRunner):
 
   # --- the loop -----------------------------------------------------------------------------
 
-  def learn(self, num_learning_iterations: int, init_at_random_ep_len: bool = False, profile: bool = False) -> None:
+  def learn(
+    self, num_learning_iterations: int, init_at_random_ep_len: bool = False, profile: bool = False, time_limit_s: float | None = None
+  ) -> None:
     """Runs ``num_learning_iterations`` PPO iterations after the completed ones.
+
+    With ``time_limit_s`` the loop also stops, checkpointing as at the end, before an iteration
+    that would end after ``time_limit_s`` seconds from the call (judged by the mean iteration so
+    far; under torchrun rank 0 decides for all ranks).
 
     With ``profile`` the device is synchronized around each stage of every step (slower) and
     ``timings`` gets seconds for 'env' (sim + SLAM + reward + resets), 'policy' (action sampling
@@ -122,6 +128,7 @@ class AslamRunner(OnPolicyRunner):
     self.timings = {"env": 0.0, "policy": 0.0, "update": 0.0}
     elapsed = 0.0
     saved_at = -1
+    loop_start = time.perf_counter()
     for it in range(start_it, total_it):
       t0 = time.perf_counter()
       log_sum: torch.Tensor | None = None
@@ -179,10 +186,24 @@ class AslamRunner(OnPolicyRunner):
       if writer is not None and (it + 1) % cfg["save_interval"] == 0:
         self.save(os.path.join(self.logger.log_dir, f"model_{it + 1}.pt"))
         saved_at = it + 1
+      if time_limit_s is not None and it + 1 < total_it and self._out_of_time(loop_start, done_it, time_limit_s):
+        if self.gpu_global_rank == 0:
+          self.progress(f"time limit of {time_limit_s:.0f} s: stopping after iteration {it + 1}")
+        break
     if writer is not None:
       if saved_at != self.current_learning_iteration:
         self.save(os.path.join(self.logger.log_dir, f"model_{self.current_learning_iteration}.pt"))
       writer.flush()
+
+  def _out_of_time(self, loop_start: float, done: int, limit_s: float) -> bool:
+    """Would one more iteration (at the mean duration so far) end past ``limit_s``?"""
+    spent = time.perf_counter() - loop_start
+    stop = torch.tensor([float(spent + spent / done > limit_s)], device=self.device)
+    if self.is_distributed:
+      import torch.distributed as dist
+
+      dist.broadcast(stop, src=0)
+    return bool(stop.item())
 
   def _check_rollout(self) -> None:
     """One host sync: the rollout's observations and rewards must be finite."""

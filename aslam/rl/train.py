@@ -96,7 +96,8 @@ def train(cfg: Annotated[TrainConfig, tyro.conf.arg(name="")]) -> Path | None:
     _write_json(run_dir / "config.json", {**to_dict(cfg), "resumed_from": str(ckpt) if ckpt else None, "world_size": runner.gpu_world_size})
     ranks = f" x {runner.gpu_world_size} ranks" if runner.is_distributed else ""
     print(f"run folder {run_dir} | {env.num_envs} envs{ranks} on {env.device} | scene {cfg.scene} | variant {cfg.variant} | slam {cfg.env.slam}")
-  runner.learn(cfg.iterations, init_at_random_ep_len=cfg.init_at_random_ep_len and ckpt is None)
+  limit = 60.0 * cfg.time_limit_min if cfg.time_limit_min > 0 else None
+  runner.learn(cfg.iterations, init_at_random_ep_len=cfg.init_at_random_ep_len and ckpt is None, time_limit_s=limit)
   return run_dir
 
 

@@ -48,6 +48,17 @@ def occupancy(logodds: wp.array3d[float], e: int, gx: float, gy: float) -> float
 
 
 @wp.func
+def occupancy_nearest(logodds: wp.array3d[float], e: int, gx: float, gy: float) -> float:
+  """Occupancy probability of the cell containing grid coordinates (gx, gy); 0.5 outside the grid.
+  One read and one exp instead of bilinear's four: the coarse level's steps span 1.7 cells."""
+  ix = int(wp.floor(gx))
+  iy = int(wp.floor(gy))
+  if ix < 0 or iy < 0 or ix >= logodds.shape[2] or iy >= logodds.shape[1]:
+    return 0.5
+  return 1.0 / (1.0 + wp.exp(-logodds[e, iy, ix]))
+
+
+@wp.func
 def scan_score(
   logodds: wp.array3d[float],
   e: int,
@@ -59,6 +70,7 @@ def scan_score(
   rmax: float,
   origin: wp.vec2,
   inv_res: float,
+  nearest: int,
   x: float,
   y: float,
   th: float,
@@ -72,7 +84,12 @@ def scan_score(
       a = th + angles[b]
       px = o[0] + r * wp.cos(a)
       py = o[1] + r * wp.sin(a)
-      total += occupancy(logodds, e, (px - origin[0]) * inv_res, (py - origin[1]) * inv_res)
+      gx = (px - origin[0]) * inv_res
+      gy = (py - origin[1]) * inv_res
+      if nearest != 0:
+        total += occupancy_nearest(logodds, e, gx, gy)
+      else:
+        total += occupancy(logodds, e, gx, gy)
       used += 1
   if used == 0:
     return 0.0
@@ -110,6 +127,7 @@ def coarse_scores_kernel(
   rmax: float,
   origin: wp.vec2,
   inv_res: float,
+  nearest: int,
   dims: wp.vec3i,
   step: wp.vec3,
   # Data in:
@@ -119,7 +137,8 @@ def coarse_scores_kernel(
   # Data out:
   scores_out: wp.array2d[float],
 ):
-  """scores_out[e, k] for candidate k = (it * ny + iy) * nx + ix, offsets centred on 0."""
+  """scores_out[e, k] for candidate k = (it * ny + iy) * nx + ix, offsets centred on 0; ``nearest``
+  != 0 reads the cell containing each endpoint instead of interpolating."""
   e, k = wp.tid()
   nx = dims[0]
   ny = dims[1]
@@ -130,7 +149,7 @@ def coarse_scores_kernel(
   x = float(c[0]) + (float(ix) - 0.5 * float(nx - 1)) * step[0]
   y = float(c[1]) + (float(iy) - 0.5 * float(ny - 1)) * step[1]
   th = float(c[2]) + (float(it) - 0.5 * float(dims[2] - 1)) * step[2]
-  scores_out[e, k] = scan_score(logodds_in, e, ranges_in, angles, mount, stride, rmin, rmax, origin, inv_res, x, y, th)
+  scores_out[e, k] = scan_score(logodds_in, e, ranges_in, angles, mount, stride, rmin, rmax, origin, inv_res, nearest, x, y, th)
 
 
 @wp.kernel
@@ -230,7 +249,7 @@ def refine_kernel(
   x = float(c[0]) + float(ix) * step[0]
   y = float(c[1]) + float(iy) * step[1]
   th = float(c[2]) + float(it) * step[2]
-  scores_out[e, k] = scan_score(logodds_in, e, ranges_in, angles, mount, stride, rmin, rmax, origin, inv_res, x, y, th)
+  scores_out[e, k] = scan_score(logodds_in, e, ranges_in, angles, mount, stride, rmin, rmax, origin, inv_res, 0, x, y, th)
 
 
 @wp.kernel

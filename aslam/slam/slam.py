@@ -72,6 +72,9 @@ class SlamConfig:
   coarse_beam_stride: int = 4
   """The coarse level uses every stride-th beam: it only has to find the basin of the best pose,
   which the fine levels then refine with ``beam_stride`` (docs/slam.md: same ATE, half the cost)."""
+  coarse_lookup: str = "bilinear"
+  """How the coarse level reads the map at a beam endpoint: 'bilinear' (four cells, as the fine
+  levels) or 'nearest' (the cell containing it: one read instead of four)."""
   temperature: float = 0.05
   """Spread-covariance temperature, in normalized score units."""
   margin_ref: float = 0.1
@@ -249,6 +252,8 @@ class WarpSlam(GraphRunner):
       raise ValueError(f"SLAM window must hold at least 2 poses, got {cfg.window}")
     if cfg.steps_xy < 1 or cfg.steps_th < 1 or cfg.beam_stride < 1 or cfg.coarse_beam_stride < 1 or cfg.gn_iterations < 1:
       raise ValueError("SLAM search steps, beam stride and Gauss-Newton iterations must be >= 1")
+    if cfg.coarse_lookup not in ("bilinear", "nearest"):
+      raise ValueError(f"SLAM coarse_lookup must be 'bilinear' or 'nearest', got {cfg.coarse_lookup!r}")
     wp.init()
     from aslam.sim import default_device
 
@@ -373,7 +378,7 @@ class WarpSlam(GraphRunner):
     origin = wp.vec2(*self.grid_origin)
     inv_res = 1.0 / cfg.resolution
     common = [self.angles, self.mount, cfg.beam_stride, self.min_range, self.max_range, origin, inv_res]
-    coarse = [self.angles, self.mount, cfg.coarse_beam_stride, self.min_range, self.max_range, origin, inv_res]
+    coarse = [self.angles, self.mount, cfg.coarse_beam_stride, self.min_range, self.max_range, origin, inv_res, int(cfg.coarse_lookup == "nearest")]
     wp.launch(W.newest_pose_kernel, dim=n, inputs=[self.count, self.win_pose], outputs=[self.newest])
     wp.launch(M.count_beams_kernel, dim=n, inputs=[cfg.beam_stride, self.min_range, self.max_range, self._ranges], outputs=[self.used])
     step = wp.vec3(*self.coarse_step)

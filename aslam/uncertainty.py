@@ -49,8 +49,7 @@ def log_d_optimality(cov: torch.Tensor) -> torch.Tensor:
   Closed form in float64 on the symmetric part S = [[a, b, c], [b, d, e], [c, e, f]]:
   det S = a (d f - e^2) - b (b f - c e) + c (b e - c d), and S is positive definite iff its
   leading principal minors a, a d - b^2 and det S are all > 0 (Sylvester's criterion).
-  About twenty element-wise kernels and no batched LU: ``torch.linalg.slogdet`` on a batch of
-  3 x 3 matrices was most of a training step's reward stage on the GPU.
+  Element-wise kernels only, no batched LU (this runs at every training step for every env).
   """
   cov = torch.as_tensor(cov)
   if cov.shape[-2:] != (3, 3):

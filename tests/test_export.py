@@ -75,3 +75,21 @@ def test_onnx_and_torchscript_match_torch_over_50_steps(tmp_path: Path, variant:
   # the mapping reached both ends of the command box and stayed inside it
   assert 0.0 < cmd[:, 0].min() and cmd[:, 0].max() < 0.4 and np.abs(cmd[:, 1]).max() < 1.0
   assert float(np.abs(act).max()) > 0.3
+
+
+def test_slim_policy_loads_like_the_checkpoint(tmp_path: Path):
+  ck = _checkpoint(tmp_path / "model_1.pt", "uncertainty")
+  files = export(ck, out_dir=tmp_path / "out", onnx=False, torchscript=False)
+  slim = Path(files["slim"])
+  data = torch.load(slim, weights_only=False)
+  assert "critic_state_dict" not in data and "optimizer_state_dict" not in data and data["slim"]
+  assert set(data) == {"actor_state_dict", "iter", "infos", "slim"}
+  a_full, _, _ = load_policy(ck)
+  a_slim, cfg, _ = load_policy(slim)
+  obs = _observations(5, 2, 130)
+  a_full.reset(), a_slim.reset()
+  with torch.inference_mode():
+    for t in range(5):
+      td = TensorDict({"policy": obs[t]}, batch_size=[2])
+      assert torch.equal(a_full(td), a_slim(td))
+  assert cfg.env.variant == "uncertainty"

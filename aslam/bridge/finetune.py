@@ -111,8 +111,12 @@ def build_finetune(ft: FinetuneConfig, ckpt: Path, log_dir: Path | None, progres
       progress(f"note: {ft.num_mini_batches} mini-batches need as many envs; using {ppo_cfg['algorithm']['num_mini_batches']}")
     infos: dict[str, Any] = {**checkpoint_infos(tcfg, env), "finetune": to_dict(ft), "base_checkpoint": str(ckpt)}
     runner = FinetuneRunner(env, ppo_cfg, log_dir=None if log_dir is None else str(log_dir), device=str(env.device), infos=infos, progress=progress)
-    # weights only: a fresh optimizer at the fine-tune lr, iterations counted from 0
-    runner.load(str(ckpt), load_cfg={"actor": True, "critic": True})
+    # weights only: a fresh optimizer at the fine-tune lr, iterations counted from 0; a slim
+    # checkpoint (aslam export: actor only) starts the critic fresh
+    has_critic = "critic_state_dict" in torch.load(ckpt, map_location="cpu", weights_only=False)
+    if not has_critic:
+      progress(f"note: {ckpt} holds no critic (a slim export): the critic starts from scratch")
+    runner.load(str(ckpt), load_cfg={"actor": True, "critic": has_critic})
     runner.current_learning_iteration = 0
   except BaseException:
     env.close()

@@ -89,6 +89,7 @@ def export(
   out_dir: Path | None = None,
   onnx: bool = True,
   torchscript: bool = True,
+  slim: bool = True,
   opset: int = 17,
 ) -> dict[str, str]:
   """Export a checkpoint's actor (normalizer, GRU, MLP, action mapping) to ONNX and TorchScript.
@@ -98,6 +99,9 @@ def export(
     out_dir: output folder; default: <checkpoint folder>/exported.
     onnx: write policy.onnx (dynamic batch).
     torchscript: write policy.ts.pt (torch.jit.script).
+    slim: write policy.pt, the checkpoint without critic and optimizer state (about a third of the
+      size): ``aslam play``, ``aslam eval`` and ``aslam finetune`` take it like a model_<it>.pt
+      (fine-tuning then starts a fresh critic), ``--resume`` does not.
     opset: ONNX opset version.
   """
   path = find_checkpoint(str(checkpoint))
@@ -131,6 +135,13 @@ def export(
     torch.jit.script(model).save(str(tmp))
     tmp.replace(f)
     written["torchscript"] = str(f)
+  if slim:
+    f = out / "policy.pt"
+    tmp = f.with_name(f".{f.name}.tmp")
+    data = torch.load(path, map_location="cpu", weights_only=False)
+    torch.save({"actor_state_dict": data["actor_state_dict"], "iter": data.get("iter"), "infos": data.get("infos"), "slim": True}, tmp)
+    tmp.replace(f)
+    written["slim"] = str(f)
   n_beams = cfg.env.sim.lidar.n_beams
   layout = [f"range_{i}" for i in range(n_beams)] + ["yaw"] + (["U"] if cfg.env.variant == "uncertainty" else [])
   meta = {

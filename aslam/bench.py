@@ -117,6 +117,7 @@ SLAM_VARIANTS = {
   "anchor": {"mode": "anchor"},
   "marginalize": {"mode": "marginalize"},
   "anchor, nearest coarse": {"mode": "anchor", "coarse_lookup": "nearest"},
+  "anchor, per-env block 256": {"mode": "anchor", "per_env_block_dim": 256},
 }
 """Named SlamConfig overrides compared by ``bench --what slam``."""
 

@@ -97,6 +97,10 @@ class SlamConfig:
   """Gauge prior sd on the oldest pose (and on the start pose)."""
   gn_iterations: int = 2
   damping: float = 1e-3
+  per_env_block_dim: int = 64
+  """CUDA threads per block of the one-thread-per-env kernels (advance, candidate selection,
+  Gauss-Newton, covariance). These are latency bound; Warp's default of 256 spreads 8192 envs over
+  32 blocks, a quarter of an H100's 132 SMs, 64 over 128 blocks. Ignored on the CPU."""
   capture_graph: bool = True
 
 
@@ -252,6 +256,8 @@ class WarpSlam(GraphRunner):
       raise ValueError(f"SLAM window must hold at least 2 poses, got {cfg.window}")
     if cfg.steps_xy < 1 or cfg.steps_th < 1 or cfg.beam_stride < 1 or cfg.coarse_beam_stride < 1 or cfg.gn_iterations < 1:
       raise ValueError("SLAM search steps, beam stride and Gauss-Newton iterations must be >= 1")
+    if cfg.per_env_block_dim < 1 or cfg.per_env_block_dim > 1024:
+      raise ValueError(f"SLAM per_env_block_dim must be in [1, 1024], got {cfg.per_env_block_dim}")
     if cfg.coarse_lookup not in ("bilinear", "nearest"):
       raise ValueError(f"SLAM coarse_lookup must be 'bilinear' or 'nearest', got {cfg.coarse_lookup!r}")
     wp.init()
@@ -364,14 +370,13 @@ class WarpSlam(GraphRunner):
 
   # --- stages (each a few launches) ---------------------------------------------------------
 
+  def _per_env(self, kernel, inputs, outputs) -> None:
+    """Launches a one-thread-per-env kernel with ``per_env_block_dim`` threads per block."""
+    wp.launch(kernel, dim=self.num_envs, inputs=inputs, outputs=outputs, block_dim=self.cfg.per_env_block_dim)
+
   def _advance(self) -> None:
     cfg = self.cfg
-    wp.launch(
-      W.advance_kernel,
-      dim=self.num_envs,
-      inputs=[self.mode, cfg.window, self.anchor_info, wp.vec4d(*cfg.odom_sd), self._odom],
-      outputs=self._window_state,
-    )
+    self._per_env(W.advance_kernel, [self.mode, cfg.window, self.anchor_info, wp.vec4d(*cfg.odom_sd), self._odom], self._window_state)
 
   def _match(self) -> None:
     cfg, n = self.cfg, self.num_envs
@@ -379,25 +384,22 @@ class WarpSlam(GraphRunner):
     inv_res = 1.0 / cfg.resolution
     common = [self.angles, self.mount, cfg.beam_stride, self.min_range, self.max_range, origin, inv_res]
     coarse = [self.angles, self.mount, cfg.coarse_beam_stride, self.min_range, self.max_range, origin, inv_res, int(cfg.coarse_lookup == "nearest")]
-    wp.launch(W.newest_pose_kernel, dim=n, inputs=[self.count, self.win_pose], outputs=[self.newest])
-    wp.launch(M.count_beams_kernel, dim=n, inputs=[cfg.beam_stride, self.min_range, self.max_range, self._ranges], outputs=[self.used])
+    self._per_env(W.newest_pose_kernel, [self.count, self.win_pose], [self.newest])
+    self._per_env(M.count_beams_kernel, [cfg.beam_stride, self.min_range, self.max_range, self._ranges], [self.used])
     step = wp.vec3(*self.coarse_step)
     wp.launch(
       M.coarse_scores_kernel, dim=(n, self.ncand), inputs=[*coarse, self.dims, step, self._logodds, self._ranges, self.newest], outputs=[self.scores]
     )
-    wp.launch(
-      M.coarse_select_kernel, dim=n, inputs=[self.dims, step, cfg.temperature, self.scores, self.newest], outputs=[self.best, self.stats, self.spread]
-    )
+    self._per_env(M.coarse_select_kernel, [self.dims, step, cfg.temperature, self.scores, self.newest], [self.best, self.stats, self.spread])
     fine = list(self.coarse_step)
     for _ in range(cfg.refine_levels):
       fine = [f / 3.0 for f in fine]
       fstep = wp.vec3(*fine)
       wp.launch(M.refine_kernel, dim=(n, 27), inputs=[*common, fstep, self._logodds, self._ranges, self.best], outputs=[self.fine_scores])
-      wp.launch(M.refine_select_kernel, dim=n, inputs=[fstep, self.fine_scores], outputs=[self.best, self.stats])
-    wp.launch(
+      self._per_env(M.refine_select_kernel, [fstep, self.fine_scores], [self.best, self.stats])
+    self._per_env(
       _finalize_match_kernel,
-      dim=n,
-      inputs=[
+      [
         wp.vec2(*cfg.sd_xy),
         wp.vec2(*cfg.sd_th),
         wp.vec2d(*self.var_uniform),
@@ -413,23 +415,15 @@ class WarpSlam(GraphRunner):
         self.spread,
         self.count,
       ],
-      outputs=[self.map_ready, self._degenerate, self.meas, self.meas_info, self.meas_ok, self._quality, self._weight],
+      [self.map_ready, self._degenerate, self.meas, self.meas_info, self.meas_ok, self._quality, self._weight],
     )
 
   def _linearize(self) -> None:
-    wp.launch(
-      W.linearize_kernel,
-      dim=self.num_envs,
-      inputs=[self.mode, *self._window_state],
-      outputs=[self.hd, self.ho, self.g, self.cost],
-    )
+    self._per_env(W.linearize_kernel, [self.mode, *self._window_state], [self.hd, self.ho, self.g, self.cost])
 
   def _solve(self, damping: float, apply: bool) -> None:
-    wp.launch(
-      W.solve_kernel,
-      dim=self.num_envs,
-      inputs=[wp.float64(damping), int(apply), self.count, self.hd, self.ho, self.g],
-      outputs=[self.s, self.y, self.win_pose, self.cov64],
+    self._per_env(
+      W.solve_kernel, [wp.float64(damping), int(apply), self.count, self.hd, self.ho, self.g], [self.s, self.y, self.win_pose, self.cov64]
     )
 
   def optimize(self, iterations: int | None = None) -> None:
@@ -441,7 +435,7 @@ class WarpSlam(GraphRunner):
     self._solve(0.0, False)
 
   def _outputs(self) -> None:
-    wp.launch(_newest_kernel, dim=self.num_envs, inputs=[self.count, self.win_pose, self.cov64], outputs=[self.newest, self._pose, self._cov])
+    self._per_env(_newest_kernel, [self.count, self.win_pose, self.cov64], [self.newest, self._pose, self._cov])
 
   def _integrate(self) -> None:
     cfg = self.cfg

@@ -244,9 +244,11 @@ class VisitedCells:
     return self._entered.bool()
 
   def _launch(self, kernel, dim, inputs, outputs) -> None:
+    # 64 threads per block: one thread per env walks a hash chain (latency bound), so more, smaller
+    # blocks spread a few thousand envs over more SMs than Warp's default of 256
     if self._wp_device.is_cuda:
       stream = wp.stream_from_torch(torch.cuda.current_stream(self.device))
-      wp.launch(kernel, dim=dim, inputs=inputs, outputs=outputs, device=self._wp_device, stream=stream)
+      wp.launch(kernel, dim=dim, inputs=inputs, outputs=outputs, device=self._wp_device, stream=stream, block_dim=64)
     else:
       wp.launch(kernel, dim=dim, inputs=inputs, outputs=outputs, device=self._wp_device)
 

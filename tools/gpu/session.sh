@@ -7,7 +7,7 @@ OUT=${OUT:-results/gpu}; mkdir -p "$OUT"
 BUDGET=${BUDGET:-590}
 export PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
-timeout 170 python -m aslam bench --what slam --sizes 4096 8192 --slam-variants anchor "anchor, per-env block 256" "anchor, nearest coarse" \
+timeout 170 python -m aslam bench --what slam --sizes ${SIZES:-4096 8192} --slam-variants anchor "anchor, per-env block 256" "anchor, nearest coarse" \
   --out "$OUT/bench_slam.json" 2>&1 | grep -v "^Module " | tee "$OUT/bench_slam.log"
 left=$((BUDGET - SECONDS - 15))
 # build + kernel compilation before the first iteration: up to ~100 s on a cold cache

@@ -129,7 +129,7 @@ class BatchSim(GraphRunner):
     self._steps_since_check = 0
     self.reset()
     if self.wp_device.is_cuda and cfg.capture_graph:
-      self._capture()
+      self._capture_graphs()
 
   # --- set-up ------------------------------------------------------------------------------
 
@@ -172,7 +172,7 @@ class BatchSim(GraphRunner):
     self._reset_mask_t = t(self._reset_mask)
     self._reset_pose_t = t(self._reset_pose)
 
-  def _capture(self) -> None:
+  def _capture_graphs(self) -> None:
     wp.synchronize_device(self.device)
     with wp.ScopedDevice(self.device):
       self._step_impl()  # load modules before capture

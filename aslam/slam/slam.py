@@ -354,11 +354,11 @@ class WarpSlam(GraphRunner):
     self._step_graph = self._reset_graph = None
     self.reset(torch.arange(n, device=self.torch_device), torch.zeros(n, 3, device=self.torch_device))
     if self.wp_device.is_cuda and cfg.capture_graph:
-      self._capture()
+      self._capture_graphs()
 
   # --- graphs -------------------------------------------------------------------------------
 
-  def _capture(self) -> None:
+  def _capture_graphs(self) -> None:
     """Captures reset and step as graphs (after one eager step, so every module is loaded),
     then resets every env."""
     self._run(None, self._step_impl)

@@ -93,3 +93,19 @@ def test_slim_policy_loads_like_the_checkpoint(tmp_path: Path):
       td = TensorDict({"policy": obs[t]}, batch_size=[2])
       assert torch.equal(a_full(td), a_slim(td))
   assert cfg.env.variant == "uncertainty"
+
+
+def test_shipped_policy_loads_by_name():
+  from aslam.rl.runner import find_checkpoint, shipped_policies
+
+  assert "env1_uncertainty" in shipped_policies()
+  path = find_checkpoint("env1_uncertainty")
+  actor, cfg, infos = load_policy("env1_uncertainty")
+  assert path.suffix == ".pt" and infos["obs_dims"] == {"policy": 130} and cfg.env.variant == "uncertainty"
+  obs = _observations(3, 2, 130)
+  actor.reset()
+  with torch.inference_mode():
+    acts = [actor(TensorDict({"policy": obs[t]}, batch_size=[2])) for t in range(3)]
+  assert all(torch.isfinite(a).all() for a in acts)
+  with pytest.raises(FileNotFoundError, match="shipped: env1_uncertainty"):
+    find_checkpoint("no_such_policy")

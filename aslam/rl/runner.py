@@ -22,7 +22,7 @@ from pathlib import Path
 import torch
 from rsl_rl.runners import OnPolicyRunner
 
-__all__ = ["AslamRunner", "atomic_torch_save", "find_checkpoint", "checkpoint_iteration"]
+__all__ = ["AslamRunner", "atomic_torch_save", "find_checkpoint", "checkpoint_iteration", "shipped_policies"]
 
 _CKPT = re.compile(r"^model_(\d+)\.pt$")
 
@@ -41,9 +41,18 @@ def checkpoint_iteration(path: str | Path) -> int:
   return int(m.group(1)) if m else -1
 
 
+def shipped_policies() -> dict[str, Path]:
+  """The policies that ship with aslam (``assets/policies/<name>.pt``, slim actor-only checkpoints), by name."""
+  from aslam.scenes.registry import assets_dir
+
+  folder = assets_dir() / "policies"
+  return {p.stem: p for p in sorted(folder.glob("*.pt"))} if folder.is_dir() else {}
+
+
 def find_checkpoint(spec: str, log_root: str | Path = "runs") -> Path:
-  """The checkpoint named by ``spec``: a model_<k>.pt file, a run folder (its highest k) or 'latest'
-  (the highest k of the most recently modified run folder under ``log_root``).
+  """The checkpoint named by ``spec``: a model_<k>.pt file, a run folder (its highest k), 'latest'
+  (the highest k of the most recently modified run folder under ``log_root``) or the name of a
+  shipped policy (``shipped_policies``, e.g. 'env1_uncertainty') when no such file or folder exists.
 
   Raises FileNotFoundError naming the path that was looked at.
   """
@@ -65,7 +74,11 @@ def find_checkpoint(spec: str, log_root: str | Path = "runs") -> Path:
       raise FileNotFoundError(f"no model_<it>.pt checkpoint in {path.resolve()}")
     return found
   if not path.is_file():
-    raise FileNotFoundError(f"checkpoint not found: {path.resolve()}")
+    shipped = shipped_policies()
+    if spec in shipped:
+      return shipped[spec]
+    names = ", ".join(shipped) or "none"
+    raise FileNotFoundError(f"checkpoint not found: {path.resolve()} (nor a shipped policy of that name; shipped: {names})")
   return path
 
 

@@ -211,12 +211,14 @@ class AslamRunner(OnPolicyRunner):
   def _out_of_time(self, loop_start: float, done: int, limit_s: float) -> bool:
     """Would one more iteration (at the mean duration so far) end past ``limit_s``?"""
     spent = time.perf_counter() - loop_start
-    stop = torch.tensor([float(spent + spent / done > limit_s)], device=self.device)
-    if self.is_distributed:
+    stop = spent + spent / done > limit_s
+    if self.is_distributed:  # every rank must stop at the same iteration: rank 0's clock decides
       import torch.distributed as dist
 
-      dist.broadcast(stop, src=0)
-    return bool(stop.item())
+      flag = torch.tensor([float(stop)], device=self.device)
+      dist.broadcast(flag, src=0)
+      stop = bool(flag.item())
+    return stop
 
   def _check_rollout(self) -> None:
     """One host sync: the rollout's observations and rewards must be finite."""

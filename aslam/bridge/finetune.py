@@ -39,13 +39,19 @@ from aslam.sim import BatchSim
 __all__ = ["finetune", "finetune_train_config", "load_base_config", "FinetuneRunner", "build_finetune"]
 
 
-def load_base_config(ckpt: Path) -> TrainConfig:
-  """The TrainConfig stored in an aslam checkpoint's infos (ValueError if there is none)."""
+def _read_base(ckpt: Path) -> tuple[TrainConfig, bool]:
+  """The TrainConfig stored in an aslam checkpoint's infos and whether it holds critic weights (a
+  slim ``aslam export`` does not); ValueError if it is no aslam checkpoint."""
   data = torch.load(ckpt, map_location="cpu", weights_only=False)
   infos = data.get("infos") or {}
   if "config" not in infos or "actor_state_dict" not in data:
     raise ValueError(f"{ckpt} is not an aslam checkpoint (no actor weights or no config in its infos)")
-  return from_dict(TrainConfig, infos["config"])
+  return from_dict(TrainConfig, infos["config"]), "critic_state_dict" in data
+
+
+def load_base_config(ckpt: Path) -> TrainConfig:
+  """The TrainConfig stored in an aslam checkpoint's infos (ValueError if there is none)."""
+  return _read_base(ckpt)[0]
 
 
 def finetune_train_config(base: TrainConfig, ft: FinetuneConfig) -> TrainConfig:
@@ -97,7 +103,7 @@ class FinetuneRunner(AslamRunner):
 
 def build_finetune(ft: FinetuneConfig, ckpt: Path, log_dir: Path | None, progress=print) -> tuple[BridgeEnv, FinetuneRunner, TrainConfig]:
   """Env (BridgeEnv) and runner of a fine-tune, the base checkpoint's weights loaded."""
-  base = load_base_config(ckpt)
+  base, has_critic = _read_base(ckpt)
   if base.variant != "uncertainty":
     raise ValueError(f"{ckpt} was trained with variant={base.variant!r}: the bridge blends U, which only the 'uncertainty' variant observes")
   tcfg = finetune_train_config(base, ft)
@@ -113,7 +119,6 @@ def build_finetune(ft: FinetuneConfig, ckpt: Path, log_dir: Path | None, progres
     runner = FinetuneRunner(env, ppo_cfg, log_dir=None if log_dir is None else str(log_dir), device=str(env.device), infos=infos, progress=progress)
     # weights only: a fresh optimizer at the fine-tune lr, iterations counted from 0; a slim
     # checkpoint (aslam export: actor only) starts the critic fresh
-    has_critic = "critic_state_dict" in torch.load(ckpt, map_location="cpu", weights_only=False)
     if not has_critic:
       progress(f"note: {ckpt} holds no critic (a slim export): the critic starts from scratch")
     runner.load(str(ckpt), load_cfg={"actor": True, "critic": has_critic})

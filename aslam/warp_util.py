@@ -7,7 +7,12 @@ from collections.abc import Callable
 import torch
 import warp as wp
 
-__all__ = ["GraphRunner", "torch_device"]
+__all__ = ["GraphRunner", "torch_device", "PER_ENV_BLOCK_DIM"]
+
+PER_ENV_BLOCK_DIM = 64
+"""CUDA threads per block for one-thread-per-env kernels. They are latency bound; Warp's default
+of 256 spreads 8192 envs over 32 blocks, a quarter of an H100's 132 SMs, 64 over 128 blocks
+(measured on the SLAM's kernels, docs/benchmarks.md)."""
 
 
 def torch_device(device: str) -> torch.device:

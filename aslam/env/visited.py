@@ -27,6 +27,8 @@ from __future__ import annotations
 import torch
 import warp as wp
 
+from aslam.warp_util import PER_ENV_BLOCK_DIM
+
 __all__ = ["VisitedCells"]
 
 
@@ -244,11 +246,10 @@ class VisitedCells:
     return self._entered.bool()
 
   def _launch(self, kernel, dim, inputs, outputs) -> None:
-    # 64 threads per block: one thread per env walks a hash chain (latency bound), so more, smaller
-    # blocks spread a few thousand envs over more SMs than Warp's default of 256
+    # one thread per env walks a hash chain (latency bound): the small per-env block size
     if self._wp_device.is_cuda:
       stream = wp.stream_from_torch(torch.cuda.current_stream(self.device))
-      wp.launch(kernel, dim=dim, inputs=inputs, outputs=outputs, device=self._wp_device, stream=stream, block_dim=64)
+      wp.launch(kernel, dim=dim, inputs=inputs, outputs=outputs, device=self._wp_device, stream=stream, block_dim=PER_ENV_BLOCK_DIM)
     else:
       wp.launch(kernel, dim=dim, inputs=inputs, outputs=outputs, device=self._wp_device)
 

@@ -34,7 +34,7 @@ import warp as wp
 from aslam.slam import grid as G
 from aslam.slam import matching as M
 from aslam.slam import window as W
-from aslam.warp_util import GraphRunner, torch_device
+from aslam.warp_util import PER_ENV_BLOCK_DIM, GraphRunner, torch_device
 
 __all__ = ["SlamConfig", "WarpSlam"]
 
@@ -97,10 +97,9 @@ class SlamConfig:
   """Gauge prior sd on the oldest pose (and on the start pose)."""
   gn_iterations: int = 2
   damping: float = 1e-3
-  per_env_block_dim: int = 64
+  per_env_block_dim: int = PER_ENV_BLOCK_DIM
   """CUDA threads per block of the one-thread-per-env kernels (advance, candidate selection,
-  Gauss-Newton, covariance). These are latency bound; Warp's default of 256 spreads 8192 envs over
-  32 blocks, a quarter of an H100's 132 SMs, 64 over 128 blocks. Ignored on the CPU."""
+  Gauss-Newton, covariance); see ``aslam.warp_util.PER_ENV_BLOCK_DIM``. Ignored on the CPU."""
   capture_graph: bool = True
 
 

@@ -128,9 +128,9 @@ def bench_slam(sizes, scene: str, device: str, reps: int, variants=("anchor",)) 
 
   rows = []
   for n in sizes:
-    for mode in variants:
+    for variant in variants:
       sim = BatchSim(SimConfig(scene=scene, num_worlds=n, device=device, spawn_margin=0.3))
-      slam = WarpSlam(SlamConfig(**SLAM_VARIANTS[mode]), n, sim.lidar.angles_np, sim.robot.lidar_pos, device=device)
+      slam = WarpSlam(SlamConfig(**SLAM_VARIANTS[variant]), n, sim.lidar.angles_np, sim.robot.lidar_pos, device=device)
       slam.reset(torch.arange(n, device=sim.torch_device), sim.pose.clone())
       for _ in range(30):
         _drive(sim, 1)
@@ -146,8 +146,8 @@ def bench_slam(sizes, scene: str, device: str, reps: int, variants=("anchor",)) 
         "slam step": slam._step_impl,
       }
       for name, fn in stages.items():
-        rows.append(_Row(name, n, mode, time_stage(fn, device, reps)))
-      print(f"  done N={n} {mode}", flush=True)
+        rows.append(_Row(name, n, variant, time_stage(fn, device, reps)))
+      print(f"  done N={n} {variant}", flush=True)
       del sim, slam
   return rows
 

@@ -25,6 +25,7 @@ from aslam.bridge.env import BridgeEnv, gtsam_external, toy_external
 from aslam.bridge.external import AsyncExternalSlam
 from aslam.env import EnvConfig
 from aslam.gtsam_backend.config import PAPER_ODOM_SIGMA, GtsamSlamConfig
+from aslam.rl.checkpoint import load_checkpoint
 from aslam.sim import BatchSim, SimConfig
 from aslam.slam.protocol import SlamBackend
 from aslam.slam.toy import GroundTruthNoiseSlam, ToySlamConfig
@@ -329,7 +330,7 @@ def test_finetune_with_gtsam_end_to_end_writes_checkpoint(tmp_path):
   args += ["--device", "cpu", "--log-root", str(tmp_path), "--run-name", "ft", "--t-bridge", "8", "--save-interval", "1"]
   main(args)
   run = tmp_path / "ft"
-  ckpt = torch.load(run / "model_1.pt", weights_only=False)
+  ckpt = load_checkpoint(run / "model_1.pt", require=())
   infos = ckpt["infos"]
   assert infos["bridge"] == {"t": 16, "alpha": 1.0}  # 8 steps x 2 envs, T_bridge 8
   ft = infos["finetune"]

@@ -10,6 +10,7 @@ import textwrap
 import pytest
 import torch
 
+from aslam.rl.checkpoint import load_checkpoint
 from aslam.rl.distributed import NO_MULTICAST, dist_info
 
 SCRIPT = textwrap.dedent(
@@ -39,7 +40,7 @@ def test_two_cpu_ranks_agree_on_parameters(tmp_path):
   cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", str(script), str(tmp_path)]
   proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=900)
   assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-  r0, r1 = (torch.load(tmp_path / f"rank{r}.pt", weights_only=False) for r in (0, 1))
+  r0, r1 = (load_checkpoint(tmp_path / f"rank{r}.pt", require=()) for r in (0, 1))
   assert r0["world_size"] == r1["world_size"] == 2
   assert r0["seed"] != r1["seed"], "ranks must be seeded differently"
   assert not torch.equal(r0["spawn"], r1["spawn"]), "ranks must simulate different worlds"

@@ -14,6 +14,7 @@ from tensordict import TensorDict
 
 from aslam.env import EnvConfig
 from aslam.env.config import action_to_command
+from aslam.rl.checkpoint import load_checkpoint
 from aslam.rl.config import TrainConfig, resolve, rsl_rl_cfg, to_dict
 from aslam.rl.export import export, load_policy
 
@@ -81,7 +82,7 @@ def test_slim_policy_loads_like_the_checkpoint(tmp_path: Path):
   ck = _checkpoint(tmp_path / "model_1.pt", "uncertainty")
   files = export(ck, out_dir=tmp_path / "out", onnx=False, torchscript=False)
   slim = Path(files["slim"])
-  data = torch.load(slim, weights_only=False)
+  data = load_checkpoint(slim, require=())
   assert "critic_state_dict" not in data and "optimizer_state_dict" not in data and data["slim"]
   assert set(data) == {"actor_state_dict", "iter", "infos", "slim"}
   a_full, _, _ = load_policy(ck)

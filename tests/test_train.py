@@ -11,6 +11,7 @@ import torch
 
 from aslam.cli import main
 from aslam.env import EnvConfig
+from aslam.rl.checkpoint import load_checkpoint
 from aslam.rl.config import PPOConfig, TrainConfig, from_dict, resolve, rsl_rl_cfg, to_dict
 from aslam.rl.train import benchmark_throughput, format_benchmark, train
 
@@ -66,7 +67,7 @@ def test_two_iterations_checkpoint_then_resume(tmp_path: Path):
   assert list(run.glob("events.out.tfevents.*")), "tensorboard events missing"
   cfg = json.loads((run / "config.json").read_text())
   assert cfg["num_envs"] == 4 and cfg["env"]["sim"]["num_worlds"] == 4 and cfg["ppo"]["learning_rate"] == 3e-4
-  ck = torch.load(run / "model_2.pt", weights_only=False)
+  ck = load_checkpoint(run / "model_2.pt", require=())
   assert ck["iter"] == 2 and ck["infos"]["obs_dims"] == {"policy": 130}
   assert not list(run.glob(".*tmp*")), "a temporary checkpoint was left behind"
   # resume from the newest checkpoint under the root: the count continues at 3, in the same folder
@@ -74,14 +75,14 @@ def test_two_iterations_checkpoint_then_resume(tmp_path: Path):
   base = dataclasses.replace(base, ppo=PPOConfig(num_mini_batches=2, num_learning_epochs=1))
   out = train(dataclasses.replace(base, resume="latest", iterations=1))
   assert out == run
-  ck3 = torch.load(run / "model_3.pt", weights_only=False)
+  ck3 = load_checkpoint(run / "model_3.pt", require=())
   assert ck3["iter"] == 3
   # the weights moved on from model_2 (one more PPO update)
   w2, w3 = ck["actor_state_dict"]["mlp.0.weight"], ck3["actor_state_dict"]["mlp.0.weight"]
   assert not torch.equal(w2, w3)
   # a wall-clock limit stops the run early, checkpointing where it stopped (5 asked, 1 run)
   train(dataclasses.replace(base, resume="latest", iterations=5, time_limit_min=1e-6))
-  assert torch.load(run / "model_4.pt", weights_only=False)["iter"] == 4
+  assert load_checkpoint(run / "model_4.pt", require=())["iter"] == 4
   assert not (run / "model_5.pt").exists()
   with pytest.raises(ValueError, match="time_limit_min"):
     train(dataclasses.replace(base, iterations=1, time_limit_min=-1.0))

@@ -92,12 +92,13 @@ def parameter_change(base: str | Path, runs: dict[str, Path]) -> str:
   fine-tune keeps updating."""
   import torch
 
+  from aslam.rl.checkpoint import load_checkpoint
   from aslam.rl.runner import find_checkpoint
 
   def weights(sd: dict) -> torch.Tensor:
     return torch.cat([v.double().flatten() for k, v in sd.items() if v.is_floating_point() and "normalizer" not in k])
 
-  ref = torch.load(find_checkpoint(str(base)), map_location="cpu", weights_only=False)
+  ref = load_checkpoint(find_checkpoint(str(base)), require=("actor_state_dict", "critic_state_dict"))
   lines = [
     "| run | actor weights, relative change | critic weights, relative change | normalizer U mean | normalizer U sd |",
     "|---|---|---|---|---|",
@@ -105,7 +106,7 @@ def parameter_change(base: str | Path, runs: dict[str, Path]) -> str:
   ra = ref["actor_state_dict"]
   lines.append(f"| base | - | - | {float(ra['obs_normalizer._mean'][0, -1]):.3f} | {float(ra['obs_normalizer._std'][0, -1]):.3f} |")
   for name, run in runs.items():
-    ck = torch.load(find_checkpoint(str(run)), map_location="cpu", weights_only=False)
+    ck = load_checkpoint(find_checkpoint(str(run)), require=("actor_state_dict", "critic_state_dict"))
     out = []
     for key in ("actor_state_dict", "critic_state_dict"):
       a, b = weights(ref[key]), weights(ck[key])

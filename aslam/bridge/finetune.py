@@ -31,6 +31,7 @@ import tyro
 
 from aslam.bridge.config import FinetuneConfig
 from aslam.bridge.env import BridgeEnv, gtsam_external, toy_external
+from aslam.rl.checkpoint import CheckpointError, load_checkpoint
 from aslam.rl.config import TrainConfig, from_dict, resolve, rsl_rl_cfg, to_dict
 from aslam.rl.runner import AslamRunner, find_checkpoint
 from aslam.rl.train import checkpoint_infos
@@ -42,10 +43,10 @@ __all__ = ["finetune", "finetune_train_config", "load_base_config", "FinetuneRun
 def _read_base(ckpt: Path) -> tuple[TrainConfig, bool]:
   """The TrainConfig stored in an aslam checkpoint's infos and whether it holds critic weights (a
   slim ``aslam export`` does not); ValueError if it is no aslam checkpoint."""
-  data = torch.load(ckpt, map_location="cpu", weights_only=False)
+  data = load_checkpoint(ckpt)
   infos = data.get("infos") or {}
-  if "config" not in infos or "actor_state_dict" not in data:
-    raise ValueError(f"{ckpt} is not an aslam checkpoint (no actor weights or no config in its infos)")
+  if not isinstance(infos, dict) or "config" not in infos:
+    raise CheckpointError(f"{ckpt} is not an aslam checkpoint (no actor weights or no config in its infos)")
   return from_dict(TrainConfig, infos["config"]), "critic_state_dict" in data
 
 

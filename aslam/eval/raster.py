@@ -333,7 +333,7 @@ def scene_raster(
   path = cache_dir(cfg) / f"{Path(resolve_scene(scene)).stem}_{key[:20]}.npz"
   if cfg.cache and path.is_file():
     try:
-      d = np.load(path)
+      d = np.load(path, allow_pickle=False)  # a cache file is data: never unpickle objects from it
       return FreeSpaceRaster(
         free=d["free"],
         occupied=d["occupied"],

@@ -27,6 +27,7 @@ from rsl_rl.utils import resolve_class
 from tensordict import TensorDict
 
 from aslam.env.config import ActionConfig
+from aslam.rl.checkpoint import CheckpointError, load_checkpoint
 from aslam.rl.config import TrainConfig, from_dict, rsl_rl_cfg
 from aslam.rl.runner import find_checkpoint
 
@@ -69,17 +70,24 @@ class ExportedActor(nn.Module):
 def load_policy(checkpoint: str | Path, device: str | torch.device = "cpu") -> tuple[nn.Module, TrainConfig, dict[str, Any]]:
   """The actor (an rsl-rl RNNModel in eval mode), the run's TrainConfig and the checkpoint infos."""
   path = find_checkpoint(str(checkpoint))
-  data = torch.load(path, map_location=device, weights_only=False)
+  data = load_checkpoint(path, map_location=device)
   infos = data.get("infos") or {}
-  if "config" not in infos or "obs_dims" not in infos:
-    raise ValueError(f"{path} is not an aslam checkpoint (no config / obs_dims in its infos)")
-  cfg = from_dict(TrainConfig, infos["config"])
-  dims = infos["obs_dims"]
+  if not isinstance(infos, dict) or "config" not in infos or "obs_dims" not in infos:
+    raise CheckpointError(f"{path} is not an aslam checkpoint (no config / obs_dims in its infos)")
+  try:
+    cfg = from_dict(TrainConfig, infos["config"])
+    dims = {str(k): int(d) for k, d in infos["obs_dims"].items()}
+  except (TypeError, ValueError, KeyError, AttributeError) as e:
+    raise CheckpointError(f"{path}: its stored configuration does not fit this aslam ({type(e).__name__}: {e})") from None
   obs = TensorDict({k: torch.zeros(1, d, device=device) for k, d in dims.items()}, batch_size=[1], device=device)
   tcfg = rsl_rl_cfg(cfg, privileged="privileged" in dims)
   actor_class, actor_cfg = resolve_class(tcfg["actor"])
   actor = actor_class(obs, tcfg["obs_groups"], "actor", 2, **actor_cfg).to(device)
-  actor.load_state_dict(data["actor_state_dict"])
+  try:
+    actor.load_state_dict(data["actor_state_dict"])
+  except (RuntimeError, TypeError, AttributeError) as e:
+    first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+    raise CheckpointError(f"{path}: the actor weights do not fit the architecture its configuration describes: {first}") from None
   actor.eval()
   return actor, cfg, infos
 
@@ -138,7 +146,7 @@ def export(
   if slim:
     f = out / "policy.pt"
     tmp = f.with_name(f".{f.name}.tmp")
-    data = torch.load(path, map_location="cpu", weights_only=False)
+    data = load_checkpoint(path)
     torch.save({"actor_state_dict": data["actor_state_dict"], "iter": data.get("iter"), "infos": data.get("infos"), "slim": True}, tmp)
     tmp.replace(f)
     written["slim"] = str(f)

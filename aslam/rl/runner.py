@@ -295,5 +295,25 @@ class AslamRunner(OnPolicyRunner):
     self.logger.save_model(path, self.current_learning_iteration)
 
   def load(self, path: str, load_cfg: dict | None = None, strict: bool = True, map_location: str | None = None) -> dict:
-    """Loads a checkpoint written by ``save`` (iteration count included); returns its infos."""
-    return super().load(path, load_cfg=load_cfg, strict=strict, map_location=map_location or str(self.device))
+    """Loads a checkpoint written by ``save`` (iteration count included); returns its infos.
+
+    Replaces ``OnPolicyRunner.load``, which unpickles with ``weights_only=False`` (a checkpoint could
+    run code): the dict is read with ``aslam.rl.checkpoint.load_checkpoint`` (weights only) and
+    handed to the algorithm as rsl-rl does. ``load_cfg`` as rsl-rl's (None: actor, critic,
+    optimizer and iteration count); CheckpointError naming the file if a needed entry is missing.
+    """
+    from aslam.rl.checkpoint import CheckpointError, load_checkpoint
+
+    cfg = load_cfg if load_cfg is not None else {"actor": True, "critic": True, "optimizer": True, "iteration": True, "rnd": True}
+    need = [k for k, flag in (("actor_state_dict", "actor"), ("critic_state_dict", "critic"), ("optimizer_state_dict", "optimizer")) if cfg.get(flag)]
+    if cfg.get("iteration"):
+      need.append("iter")
+    data = load_checkpoint(path, map_location=map_location or str(self.device), require=need)
+    try:
+      load_iteration = self.alg.load(data, cfg, strict)
+    except (RuntimeError, KeyError, ValueError) as e:
+      first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+      raise CheckpointError(f"{path} does not fit this run's policy (another architecture or observation size?): {first}") from None
+    if load_iteration:
+      self.current_learning_iteration = int(data["iter"])
+    return data.get("infos") or {}

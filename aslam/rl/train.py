@@ -19,6 +19,7 @@ import torch
 import tyro
 
 from aslam.env import ActiveSlamEnv
+from aslam.rl.checkpoint import load_checkpoint
 from aslam.rl.config import TrainConfig, resolve, rsl_rl_cfg, to_dict
 from aslam.rl.runner import AslamRunner, find_checkpoint
 
@@ -47,7 +48,7 @@ def build(cfg: TrainConfig, log_dir: str | Path | None = None, progress=print) -
 
 
 def _check_compatible(ckpt: Path, cfg: TrainConfig) -> None:
-  infos = torch.load(ckpt, map_location="cpu", weights_only=False).get("infos") or {}
+  infos = load_checkpoint(ckpt, require=("actor_state_dict", "critic_state_dict", "optimizer_state_dict", "iter")).get("infos") or {}
   saved = infos.get("config")
   if not saved:
     return

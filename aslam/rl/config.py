@@ -88,6 +88,10 @@ class TrainConfig:
   time_limit_min: float = 0.0
   """Stop (checkpointing as at the end) before an iteration that would end past this many minutes
   of training; 0: no limit, run all ``iterations``."""
+  stop_at: float = 0.0
+  """Unix time (s) by which training must have stopped: the run stops, checkpointing as at the end,
+  before an iteration that would end later (judged like ``time_limit_min``); 0: none. For
+  preemptible machines whose scheduler names a deadline (tools/gpu/paper.sh)."""
   save_interval: int = 50
   """Write model_<it>.pt every this many iterations (and always at the end)."""
   log_root: str = "runs"
@@ -132,6 +136,8 @@ def resolve(cfg: TrainConfig, device: str | None = None) -> TrainConfig:
     raise ValueError(f"num_envs must be >= 1, got {num_envs}")
   if not cfg.time_limit_min >= 0:
     raise ValueError(f"time_limit_min must be >= 0 (0: no limit), got {cfg.time_limit_min}")
+  if not cfg.stop_at >= 0:
+    raise ValueError(f"stop_at must be a Unix time >= 0 (0: none), got {cfg.stop_at}")
   sim = dataclasses.replace(cfg.env.sim, scene=cfg.scene, num_worlds=num_envs, seed=seed, device=device)
   toy = dataclasses.replace(cfg.env.toy_slam, seed=seed)
   env = dataclasses.replace(cfg.env, sim=sim, toy_slam=toy, variant=cfg.variant)

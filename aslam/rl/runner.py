@@ -15,6 +15,8 @@ from __future__ import annotations
 import datetime
 import os
 import re
+import signal
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -121,6 +123,11 @@ class AslamRunner(OnPolicyRunner):
     that would end after ``time_limit_s`` seconds from the call (judged by the mean iteration so
     far; under torchrun rank 0 decides for all ranks).
 
+    SIGTERM or SIGINT (a preempted machine, a scheduler, Ctrl-C) stops the loop the same way after
+    the iteration in progress, so the checkpoint and its tensorboard events are written; a second
+    signal interrupts at once (KeyboardInterrupt). Handlers are installed only in the main thread
+    and restored on return.
+
     With ``profile`` the device is synchronized around each stage of every step (slower) and
     ``timings`` gets seconds for 'env' (sim + SLAM + reward + resets), 'policy' (action sampling
     and storage) and 'update' (returns + PPO epochs).
@@ -139,6 +146,30 @@ class AslamRunner(OnPolicyRunner):
     start_it = self.current_learning_iteration
     total_it = start_it + num_learning_iterations
     self.timings = {"env": 0.0, "policy": 0.0, "update": 0.0}
+    signalled: list[int] = []
+    previous = self._install_stop_handlers(signalled)
+    try:
+      self._loop(obs, start_it, total_it, steps, profile, time_limit_s, signalled, writer)
+    finally:
+      for sig, handler in previous.items():
+        signal.signal(sig, handler)
+
+  @staticmethod
+  def _install_stop_handlers(signalled: list[int]) -> dict:
+    """SIGTERM/SIGINT append to ``signalled`` (a second one raises KeyboardInterrupt); returns the old handlers."""
+    if threading.current_thread() is not threading.main_thread():
+      return {}
+
+    def request_stop(signum, frame):
+      if signalled:
+        raise KeyboardInterrupt(f"second signal {signal.Signals(signum).name}")
+      signalled.append(signum)
+
+    return {sig: signal.signal(sig, request_stop) for sig in (signal.SIGTERM, signal.SIGINT)}
+
+  def _loop(self, obs, start_it: int, total_it: int, steps: int, profile: bool, time_limit_s: float | None, signalled: list[int], writer) -> None:
+    """The iterations of ``learn``: rollout, returns, PPO update, logs, checkpoints, stop checks."""
+    env, alg, cfg = self.env, self.alg, self.cfg
     elapsed = 0.0
     saved_at = -1
     loop_start = time.perf_counter()
@@ -199,20 +230,21 @@ class AslamRunner(OnPolicyRunner):
       if writer is not None and (it + 1) % cfg["save_interval"] == 0:
         self.save(os.path.join(self.logger.log_dir, f"model_{it + 1}.pt"))
         saved_at = it + 1
-      if time_limit_s is not None and it + 1 < total_it and self._out_of_time(loop_start, done_it, time_limit_s):
+      if it + 1 < total_it and self._should_stop(loop_start, done_it, time_limit_s, bool(signalled)):
         if self.gpu_global_rank == 0:
-          self.progress(f"time limit of {time_limit_s:.0f} s: stopping after iteration {it + 1}")
+          why = f"signal {signal.Signals(signalled[0]).name}" if signalled else f"time limit of {time_limit_s:.0f} s"
+          self.progress(f"{why}: stopping after iteration {it + 1}")
         break
     if writer is not None:
       if saved_at != self.current_learning_iteration:
         self.save(os.path.join(self.logger.log_dir, f"model_{self.current_learning_iteration}.pt"))
       writer.flush()
 
-  def _out_of_time(self, loop_start: float, done: int, limit_s: float) -> bool:
-    """Would one more iteration (at the mean duration so far) end past ``limit_s``?"""
+  def _should_stop(self, loop_start: float, done: int, limit_s: float | None, signalled: bool) -> bool:
+    """A stop signal arrived, or one more iteration (at the mean duration so far) would end past ``limit_s``."""
     spent = time.perf_counter() - loop_start
-    stop = spent + spent / done > limit_s
-    if self.is_distributed:  # every rank must stop at the same iteration: rank 0's clock decides
+    stop = signalled or (limit_s is not None and spent + spent / done > limit_s)
+    if self.is_distributed:  # every rank must stop at the same iteration: rank 0 decides
       import torch.distributed as dist
 
       flag = torch.tensor([float(stop)], device=self.device)

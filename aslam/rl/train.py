@@ -98,6 +98,9 @@ def train(cfg: Annotated[TrainConfig, tyro.conf.arg(name="")]) -> Path | None:
     ranks = f" x {runner.gpu_world_size} ranks" if runner.is_distributed else ""
     print(f"run folder {run_dir} | {env.num_envs} envs{ranks} on {env.device} | scene {cfg.scene} | variant {cfg.variant} | slam {cfg.env.slam}")
   limit = 60.0 * cfg.time_limit_min if cfg.time_limit_min > 0 else None
+  if cfg.stop_at > 0:
+    left = cfg.stop_at - time.time()
+    limit = left if limit is None else min(limit, left)
   runner.learn(cfg.iterations, init_at_random_ep_len=cfg.init_at_random_ep_len and ckpt is None, time_limit_s=limit)
   return run_dir
 

@@ -8,7 +8,10 @@ Schema (all lengths in metres, layout frame: the arena's lower-left corner is (0
   ``tris``: ``[[x0, y0, x1, y1, x2, y2], ...]``,
   optional ``rough_walls``: ``{"bump_depth", "bump_length", "bump_probability", "seed"?}``,
   optional ``spawn_regions``: ``[[x_min, y_min, x_max, y_max], ...]`` (default: the whole
-  interior inside the border).
+  interior inside the border),
+  optional ``circles``: ``[[x_centre, y_centre, radius], ...]`` (round columns, as cylinders),
+  optional ``arena``, ``border_thickness``, ``wall_height``: override the file's values for this
+  scene (a file of procedural layouts holds arenas of different sizes).
 
 The generated MJCF centres the arena on the world origin (the paper's spawn frame), so
 layout point (x, y) lands at (x - width/2, y - height/2). Obstacles are static geoms of
@@ -31,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["MazeLayout", "RoughWalls", "load_layouts", "layout_to_mjcf", "write_scenes"]
+__all__ = ["MazeLayout", "RoughWalls", "layout_to_dict", "load_layouts", "layout_to_mjcf", "write_scenes"]
 
 _EPS = 1e-9
 
@@ -58,6 +61,8 @@ class MazeLayout:
   tris: list[tuple[float, float, float, float, float, float]] = field(default_factory=list)
   rough: RoughWalls | None = None
   spawn_regions: list[tuple[float, float, float, float]] | None = None
+  circles: list[tuple[float, float, float]] = field(default_factory=list)
+  """Round columns ``(x_centre, y_centre, radius)``, written as cylinders."""
 
 
 class LayoutError(ValueError):
@@ -104,18 +109,28 @@ def load_layouts(path: str | Path) -> dict[str, MazeLayout]:
     raise LayoutError(f"{path}: not valid JSON ({e})") from None
   if not isinstance(raw, dict):
     raise LayoutError(f"{path}: top level must be an object")
-  for key in ("arena", "border_thickness", "wall_height"):
-    if key not in raw:
-      raise LayoutError(f"{path}: missing '{key}'")
-  arena = _num_list(raw["arena"], 2, f"{path}: arena")
-  border = _num(raw["border_thickness"], f"{path}: border_thickness")
-  height = _num(raw["wall_height"], f"{path}: wall_height")
-  if min(arena) <= 2 * border or border < 0 or height <= 0:
-    raise LayoutError(f"{path}: arena {arena}, border {border}, wall height {height} make no room")
+  arena0, border0, height0 = raw.get("arena"), raw.get("border_thickness"), raw.get("wall_height")
+  if arena0 is not None:
+    arena0 = _num_list(arena0, 2, f"{path}: arena")
+  if border0 is not None:
+    border0 = _num(border0, f"{path}: border_thickness")
+  if height0 is not None:
+    height0 = _num(height0, f"{path}: wall_height")
+  if arena0 is not None and border0 is not None and height0 is not None and (min(arena0) <= 2 * border0 or border0 < 0 or height0 <= 0):
+    raise LayoutError(f"{path}: arena {arena0}, border {border0}, wall height {height0} make no room")
   layouts = {}
   for name, scene in raw.items():
     if not (isinstance(scene, dict) and "rects" in scene):
       continue
+    where = f"{path}: {name}" if any(k in scene for k in ("arena", "border_thickness", "wall_height")) else f"{path}:"
+    for key in ("arena", "border_thickness", "wall_height"):
+      if key not in scene and key not in raw:
+        raise LayoutError(f"{path}: missing '{key}' (at the top level or in scene {name})")
+    arena = _num_list(scene.get("arena", arena0), 2, f"{where} arena")
+    border = _num(scene.get("border_thickness", border0), f"{where} border_thickness")
+    height = _num(scene.get("wall_height", height0), f"{where} wall_height")
+    if min(arena) <= 2 * border or border < 0 or height <= 0:
+      raise LayoutError(f"{where} arena {list(arena)}, border {border}, wall height {height} make no room")
     rects = [_num_list(r, 4, f"{name}.rects[{i}]") for i, r in enumerate(_list_entry(scene, "rects", name))]
     for i, r in enumerate(rects):
       if r[2] <= 0 or r[3] <= 0:
@@ -140,10 +155,35 @@ def load_layouts(path: str | Path) -> dict[str, MazeLayout]:
     spawn = None
     if "spawn_regions" in scene:
       spawn = [_num_list(s, 4, f"{name}.spawn_regions[{i}]") for i, s in enumerate(_list_entry(scene, "spawn_regions", name))]
-    layouts[name] = MazeLayout(name, arena, border, height, rects, tris, rough, spawn)
+    circles = [_num_list(c, 3, f"{name}.circles[{i}]") for i, c in enumerate(_list_entry(scene, "circles", name))]
+    for i, c in enumerate(circles):
+      if c[2] <= 0:
+        raise LayoutError(f"{name}.circles[{i}]: radius must be positive, got {c}")
+    layouts[name] = MazeLayout(name, arena, border, height, rects, tris, rough, spawn, circles)
   if not layouts:
     raise LayoutError(f"{path}: no scene (an object with 'rects') found")
   return layouts
+
+
+def layout_to_dict(layout: MazeLayout, **extra) -> dict:
+  """One scene object of the schema, with its own ``arena``, ``border_thickness`` and ``wall_height``
+  (``load_layouts`` reads it back to an equal MazeLayout); ``extra`` keys are added (e.g. a seed)."""
+  d: dict = {
+    **extra,
+    "arena": [float(v) for v in layout.arena],
+    "border_thickness": float(layout.border),
+    "wall_height": float(layout.wall_height),
+    "rects": [[float(v) for v in r] for r in layout.rects],
+    "tris": [[float(v) for v in t] for t in layout.tris],
+  }
+  if layout.circles:
+    d["circles"] = [[float(v) for v in c] for c in layout.circles]
+  if layout.rough is not None:
+    rw = layout.rough
+    d["rough_walls"] = {"bump_depth": rw.depth, "bump_length": rw.length, "bump_probability": rw.probability, "seed": rw.seed}
+  if layout.spawn_regions is not None:
+    d["spawn_regions"] = [[float(v) for v in r] for r in layout.spawn_regions]
+  return d
 
 
 # --- 2D geometry -------------------------------------------------------------------------
@@ -180,7 +220,14 @@ def _obstacle_polys(layout: MazeLayout) -> list[np.ndarray]:
   border = [_rect_poly(0, 0, w, b), _rect_poly(0, h - b, w, b), _rect_poly(0, b, b, h - 2 * b), _rect_poly(w - b, b, b, h - 2 * b)]
   rects = [_rect_poly(*r) for r in layout.rects]
   tris = [_ccw(np.array(t, dtype=np.float64).reshape(3, 2)) for t in layout.tris]
-  return border + rects + tris
+  return border + rects + tris + [_circle_poly(*c) for c in layout.circles]
+
+
+def _circle_poly(x: float, y: float, r: float, n: int = 16) -> np.ndarray:
+  """A CCW n-gon circumscribing the circle (contains it), for overlap tests."""
+  a = (np.arange(n) + 0.5) * 2 * np.pi / n
+  rr = r / math.cos(math.pi / n)
+  return np.stack([x + rr * np.cos(a), y + rr * np.sin(a)], axis=1)
 
 
 def rough_bumps(layout: MazeLayout) -> list[np.ndarray]:
@@ -191,8 +238,20 @@ def rough_bumps(layout: MazeLayout) -> list[np.ndarray]:
   rng = np.random.default_rng(rw.seed)
   obstacles = _obstacle_polys(layout)
   arena = _rect_poly(0, 0, *layout.arena)
+  # AABB pre-filter (exact: polygons whose AABBs are apart are apart, which the SAT test also finds)
+  olo = np.array([o.min(0) for o in obstacles])
+  ohi = np.array([o.max(0) for o in obstacles])
   bumps: list[np.ndarray] = []
-  for poly in obstacles:
+  blo: list[np.ndarray] = []
+  bhi: list[np.ndarray] = []
+
+  def near(box: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    if len(lo) == 0:
+      return np.zeros(0, dtype=int)
+    a, b = box.min(0), box.max(0)
+    return np.nonzero(np.all((lo < b) & (hi > a), axis=1))[0]
+
+  for poly in obstacles[: len(obstacles) - len(layout.circles)]:
     for i in range(len(poly)):
       a, b = poly[i], poly[(i + 1) % len(poly)]
       edge = b - a
@@ -206,8 +265,12 @@ def rough_bumps(layout: MazeLayout) -> list[np.ndarray]:
         p1 = p0 + t * rw.length
         box = np.array([p0, p1, p1 + n * rw.depth, p0 + n * rw.depth])
         inside = np.all(box >= arena.min(0) - 1e-9) and np.all(box <= arena.max(0) + 1e-9)
-        if inside and not any(_overlap(box, o) for o in obstacles) and not any(_overlap(box, o) for o in bumps):
+        if not inside or any(_overlap(box, obstacles[j]) for j in near(box, olo, ohi)):
+          continue
+        if not any(_overlap(box, bumps[j]) for j in near(box, np.array(blo).reshape(-1, 2), np.array(bhi).reshape(-1, 2))):
           bumps.append(box)
+          blo.append(box.min(0))
+          bhi.append(box.max(0))
   return bumps
 
 
@@ -269,6 +332,8 @@ def layout_to_mjcf(layout: MazeLayout, source: str = "") -> str:
     lines.append(_box_geom(f"rect_{i}", _rect_poly(*r), cx, cy, hz))
   for i in range(len(layout.tris)):
     lines.append(f'    <geom name="tri_{i}" class="wall" type="mesh" mesh="tri_{i}"/>')
+  for i, (x, y, r) in enumerate(layout.circles):
+    lines.append(f'    <geom name="col_{i}" class="wall" type="cylinder" pos="{_fmt(x - cx, y - cy, hz)}" size="{_fmt(r, hz)}"/>')
   for i, poly in enumerate(rough_bumps(layout)):
     lines.append(_box_geom(f"bump_{i}", poly, cx, cy, hz))
   regions = layout.spawn_regions or [(b, b, w - b, h - b)]

@@ -8,7 +8,7 @@ PY := $(VENV)/bin/python
 TORCH_SPEC ?= torch==2.13.0
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint bench clean scenes
+.PHONY: demo test test-fast lint bench clean scenes
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -23,12 +23,16 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(PY) -m pytest -q tests
 
+# the inner loop: everything but the tests marked slow (pyproject.toml [tool.pytest.ini_options] markers)
+test-fast: $(STAMP)
+	$(PY) -m pytest -q -m "not slow" tests
+
 lint: $(STAMP)
 	$(VENV)/bin/ruff check aslam tools tests
 	$(VENV)/bin/ruff format --check aslam tools tests
 
 bench: $(STAMP)
-	$(VENV)/bin/aslam bench sim
+	$(VENV)/bin/aslam bench --what sim
 
 scenes: $(STAMP)
 	$(PY) tools/maze2mjcf.py assets/layouts/paper_mazes.json --out-dir assets/mjcf

@@ -1,4 +1,4 @@
-"""Benchmarks that print tables: ``aslam bench sim``, ``aslam bench slam``, ``aslam bench all``.
+"""Benchmarks that print tables: ``aslam bench --what sim|slam|accuracy|all``.
 
 Every stage is timed as its own captured CUDA graph (or a plain launch sequence on the
 CPU): warm-up replays first, then ``repeats`` batches of ``reps`` replays, each batch timed
@@ -13,6 +13,7 @@ import statistics
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
@@ -71,8 +72,8 @@ def _drive(sim, k: int) -> None:
   g = torch.Generator(device=sim.torch_device)
   g.manual_seed(0)
   for _ in range(k):
-    v = 0.2 + 0.2 * torch.rand(sim.nworld, device=sim.torch_device, generator=g)
-    w = 2 * torch.rand(sim.nworld, device=sim.torch_device, generator=g) - 1
+    v = 0.2 + 0.2 * torch.rand(sim.num_envs, device=sim.torch_device, generator=g)
+    w = 2 * torch.rand(sim.num_envs, device=sim.torch_device, generator=g) - 1
     sim.step(v, w)
 
 
@@ -90,7 +91,7 @@ def bench_sim(sizes, scene: str, device: str, variants: list[str], reps: int) ->
   rows = []
   for n in sizes:
     for name in variants:
-      rows += _bench_sim_variant(replace(SimConfig(scene=scene, num_worlds=n, device=device), **presets[name]), name, reps)
+      rows += _bench_sim_variant(replace(SimConfig(scene=scene, num_envs=n, device=device), **presets[name]), name, reps)
   return rows
 
 
@@ -99,7 +100,7 @@ def _bench_sim_variant(cfg, name: str, reps: int) -> list[_Row]:
   from aslam.sim import BatchSim
 
   sim = BatchSim(cfg)
-  n, device = cfg.num_worlds, sim.device
+  n, device = cfg.num_envs, sim.device
   _drive(sim, 20)
   sim.check()
   lidar, qpos, ones, counter = sim.lidar, sim.d.qpos, sim._ones, sim._counter
@@ -129,7 +130,7 @@ def bench_slam(sizes, scene: str, device: str, reps: int, variants=("anchor",)) 
   rows = []
   for n in sizes:
     for variant in variants:
-      sim = BatchSim(SimConfig(scene=scene, num_worlds=n, device=device, spawn_margin=0.3))
+      sim = BatchSim(SimConfig(scene=scene, num_envs=n, device=device, spawn_margin=0.3))
       slam = WarpSlam(SlamConfig(**SLAM_VARIANTS[variant]), n, sim.lidar.angles_np, sim.robot.lidar_pos, device=device)
       slam.reset(torch.arange(n, device=sim.torch_device), sim.pose.clone())
       for _ in range(30):
@@ -159,7 +160,7 @@ def slam_accuracy(scene: str, device: str, n: int = 64, steps: int = 600, seed: 
   from aslam.slam import SlamConfig, WarpSlam
   from aslam.uncertainty import u_fixed
 
-  sim = BatchSim(SimConfig(scene=scene, num_worlds=n, device=device, seed=seed, spawn_margin=0.3))
+  sim = BatchSim(SimConfig(scene=scene, num_envs=n, device=device, seed=seed, spawn_margin=0.3))
   slam = WarpSlam(slam_cfg or SlamConfig(), n, sim.lidar.angles_np, sim.robot.lidar_pos, device=device)
   slam.reset(torch.arange(n, device=sim.torch_device), sim.pose.clone())
   errs, us, cols = [], [], []
@@ -215,8 +216,8 @@ def lagged_correlation(err: np.ndarray, u: np.ndarray, max_lag: int = 50) -> tup
 
 
 def bench(
-  what: str = "all",
-  sizes: tuple[int, ...] = (1024, 4096, 8192, 16384),
+  what: Literal["sim", "slam", "accuracy", "all"] = "all",
+  sizes: tuple[int, ...] | None = None,
   scene: str = "env1",
   device: str | None = None,
   reps: int = 20,
@@ -234,7 +235,7 @@ def bench(
 
   Args:
     what: 'sim', 'slam', 'accuracy' or 'all'.
-    sizes: numbers of worlds.
+    sizes: numbers of envs; default 1024, 4096, 8192, 16384 on CUDA, 4 and 16 on the CPU.
     scene: scene name or MJCF path.
     device: warp device (default: CUDA if present).
     reps: replays per timed batch.
@@ -243,10 +244,12 @@ def bench(
     accuracy_envs: envs for the SLAM accuracy run.
     out: optional JSON file for the raw numbers.
   """
-  from aslam.sim import default_device
+  from aslam.warp_util import default_device
 
   wp.config.quiet = True
   device = device or default_device()
+  if sizes is None:
+    sizes = (1024, 4096, 8192, 16384) if device.startswith("cuda") else (4, 16)
   name = wp.get_device(device).name
   print(f"device: {device} ({name}), warp {wp.__version__}, torch {torch.__version__}, date {time.strftime('%Y-%m-%d')}")
   results = {"device": name, "date": time.strftime("%Y-%m-%d")}

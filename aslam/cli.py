@@ -8,7 +8,7 @@ import sys
 # name -> (module, function, one-line help)
 COMMANDS: dict[str, tuple[str, str, str]] = {
   "demo": ("aslam.demo", "demo", "Run the demo: robots in env1, write a PNG of walls, trajectories and scans."),
-  "bench": ("aslam.bench", "bench", "Benchmarks that print tables (sim, lidar, slam, train)."),
+  "bench": ("aslam.bench", "bench", "Benchmarks that print tables (--what sim, slam, accuracy or all; training throughput: aslam train --bench)."),
   "maze2mjcf": ("aslam.scenes.cli", "maze2mjcf", "Maze layout JSON -> MJCF scenes."),
   "procgen": ("aslam.scenes.cli", "procgen", "Procedural layouts (train or held-out test seeds) -> a layout JSON (and MJCF, PNG)."),
   "train": ("aslam.rl.train", "train", "Train an Active-SLAM policy (PPO + GRU, rsl-rl); checkpoints and tensorboard in runs/<name>/."),
@@ -20,10 +20,6 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
   "plot-training": ("aslam.eval.figures", "plot_training", "Plot training curves from a tensorboard run directory."),
   "validate": ("aslam.validate.report", "validate", "Validate the Warp SLAM against gtsam; write a markdown report."),
 }
-
-
-def register(name: str, module: str, func: str, help_text: str) -> None:
-  COMMANDS[name] = (module, func, help_text)
 
 
 def _usage() -> str:

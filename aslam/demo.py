@@ -105,13 +105,13 @@ def rollout(sim: BatchSim, steps: int, cfg: WanderConfig, seed: int = 0, slam=No
   gen = torch.Generator(device=dev)
   gen.manual_seed(seed)
   angles = torch.as_tensor(sim.lidar.angles_np, device=dev)
-  poses = torch.empty(steps + 1, sim.nworld, 3, device=dev)
+  poses = torch.empty(steps + 1, sim.num_envs, 3, device=dev)
   est = torch.empty_like(poses) if slam is not None else None
-  us = torch.zeros(steps + 1, sim.nworld, device=dev)
-  collisions = torch.zeros(sim.nworld, dtype=torch.int64, device=dev)
+  us = torch.zeros(steps + 1, sim.num_envs, device=dev)
+  collisions = torch.zeros(sim.num_envs, dtype=torch.int64, device=dev)
   poses[0].copy_(sim.pose)
   if slam is not None:
-    slam.reset(torch.arange(sim.nworld, device=dev), sim.pose.clone())
+    slam.reset(torch.arange(sim.num_envs, device=dev), sim.pose.clone())
     est[0].copy_(slam.pose)
     us[0] = u_fixed(slam.cov)
   t0 = time.perf_counter()
@@ -201,7 +201,7 @@ def plot_demo(path: Path, sim: BatchSim, run: Rollout, title: str) -> Path:
   ax.add_collection(PolyCollection(tris, facecolors="0.45", edgecolors="0.45", linewidths=0.2))
   colours = plt.get_cmap("tab10")
   pts = lidar_points(run.poses[-1], run.ranges, sim.lidar.angles_np, sim.robot.lidar_pos, sim.cfg.lidar.max_range)
-  for i in range(sim.nworld):
+  for i in range(sim.num_envs):
     col = colours(i % 10)
     xy = run.poses[:, i, :2]
     ax.plot(xy[:, 0], xy[:, 1], "-", color=col, lw=1.6, label=f"robot {i}" + (f" ({run.collisions[i]} contact steps)" if run.collisions[i] else ""))
@@ -247,7 +247,7 @@ def plot_demo(path: Path, sim: BatchSim, run: Rollout, title: str) -> Path:
 def demo(
   out: Path = Path("results/demo"),
   scene: str = "env1",
-  num_worlds: int = 4,
+  num_envs: int = 4,
   steps: int = 300,
   seed: int = 0,
   device: str | None = None,
@@ -259,7 +259,7 @@ def demo(
   Args:
     out: output folder.
     scene: built-in scene name or a path to an MJCF scene.
-    num_worlds: number of robots (one per parallel world).
+    num_envs: number of robots (one per parallel world).
     steps: control steps of 0.1 s.
     seed: seeds the spawn poses, the sensor noise and the policy's jitter.
     device: 'cpu' or 'cuda:0'; default: CUDA when present.
@@ -278,25 +278,25 @@ def demo(
   if checkpoint is not None:
     policy = _checkpoint_policy(Path(checkpoint))
     who = f"policy {Path(checkpoint).parent.name}/{Path(checkpoint).name}"
-  sim = BatchSim(SimConfig(scene=scene, num_worlds=num_worlds, device=device, seed=seed))
+  sim = BatchSim(SimConfig(scene=scene, num_envs=num_envs, device=device, seed=seed))
   open_start(sim)
   mapper = None
   if slam:
     from aslam.slam import SlamConfig, WarpSlam
 
     mapper = WarpSlam(
-      SlamConfig(), sim.nworld, sim.lidar.angles_np, sim.robot.lidar_pos, sim.cfg.lidar.min_range, sim.cfg.lidar.max_range, device=sim.device
+      SlamConfig(), sim.num_envs, sim.lidar.angles_np, sim.robot.lidar_pos, sim.cfg.lidar.min_range, sim.cfg.lidar.max_range, device=sim.device
     )
   run = rollout(sim, steps, WanderConfig(), seed=seed, slam=mapper, policy=policy)
   rate = (steps - 1) / run.seconds if steps > 1 and run.seconds > 0 else float("nan")
   touching = int((run.collisions > 0).sum())
-  title = f"{Path(scene).stem}: {num_worlds} robots, {steps} steps ({steps * sim.cfg.control_dt:.0f} s), {who}"
+  title = f"{Path(scene).stem}: {num_envs} robots, {steps} steps ({steps * sim.cfg.control_dt:.0f} s), {who}"
   png = plot_demo(Path(out) / "demo.png", sim, run, title)
   print(f"wrote {png}")
   slam_txt = f", SLAM ATE RMSE {np.mean(ate(run)):.3f} m (mean over robots)" if mapper is not None else ""
   print(
-    f"demo: {num_worlds} robots x {steps} steps in {scene} on {sim.device}: {rate:.1f} steps/s ({rate * num_worlds:.0f} robot-steps/s), "
-    f"collisions: {touching} of {num_worlds} robots touched an obstacle ({int(run.collisions.sum())} contact steps){slam_txt}"
+    f"demo: {num_envs} robots x {steps} steps in {scene} on {sim.device}: {rate:.1f} steps/s ({rate * num_envs:.0f} robot-steps/s), "
+    f"collisions: {touching} of {num_envs} robots touched an obstacle ({int(run.collisions.sum())} contact steps){slam_txt}"
   )
   return png
 
@@ -318,7 +318,7 @@ def _checkpoint_policy(path: Path):
       if slam is None:
         raise ValueError(f"{path} was trained with U in the observation: run the demo with the SLAM (--slam)")
       if "u" not in state:
-        state["u"] = UncertaintySignal(cfg.env.uncertainty, sim.nworld, sim.torch_device)
+        state["u"] = UncertaintySignal(cfg.env.uncertainty, sim.num_envs, sim.torch_device)
       parts.append(state["u"](slam.cov)[:, None])
     obs = torch.cat(parts, dim=-1).cpu()
     h = state.get("h", model.initial_state(obs.shape[0]))

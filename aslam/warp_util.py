@@ -7,12 +7,23 @@ from collections.abc import Callable
 import torch
 import warp as wp
 
-__all__ = ["GraphRunner", "torch_device", "PER_ENV_BLOCK_DIM"]
+__all__ = ["GraphRunner", "default_device", "default_num_envs", "torch_device", "PER_ENV_BLOCK_DIM"]
 
 PER_ENV_BLOCK_DIM = 64
 """CUDA threads per block for one-thread-per-env kernels. They are latency bound; Warp's default
 of 256 spreads 8192 envs over 32 blocks, a quarter of an H100's 132 SMs, 64 over 128 blocks
-(measured on the SLAM's kernels, docs/benchmarks.md)."""
+(figures for the SLAM's kernels in docs/benchmarks.md)."""
+
+
+def default_device() -> str:
+  """``cuda:0`` when Warp sees a CUDA device, else ``cpu``."""
+  wp.init()
+  return "cuda:0" if wp.is_cuda_available() else "cpu"
+
+
+def default_num_envs(device: str) -> int:
+  """Parallel envs when none are given: 4096 on CUDA, 4 on the CPU."""
+  return 4096 if str(device).startswith("cuda") else 4
 
 
 def torch_device(device: str) -> torch.device:

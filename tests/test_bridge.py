@@ -37,7 +37,7 @@ U_NEW = 0.507883  # toy sd 0.2
 
 @pytest.fixture(scope="module")
 def sim(device):
-  return BatchSim(SimConfig(num_worlds=2, device=device, seed=3))
+  return BatchSim(SimConfig(num_envs=2, device=device, seed=3))
 
 
 def _env_cfg(sim: BatchSim, mode: str = "fixed") -> EnvConfig:
@@ -314,14 +314,14 @@ def test_slow_backend_times_out_falls_back_and_is_rebuilt(caplog):
 
 def test_finetune_with_gtsam_end_to_end_writes_checkpoint(tmp_path):
   from aslam.cli import main
-  from aslam.rl.config import PPOConfig, TrainConfig
+  from aslam.rl.config import PPOConfig, train_config
   from aslam.rl.export import load_policy
   from aslam.rl.train import train
 
   base = train(
-    TrainConfig(
-      num_envs=2, device="cpu", steps_per_env=8, iterations=1, save_interval=1, log_root=str(tmp_path), run_name="base",
-      env=EnvConfig(slam="toy"), ppo=PPOConfig(num_mini_batches=1, num_learning_epochs=1),
+    train_config(
+      num_envs=2, device="cpu", slam="toy", steps_per_env=8, iterations=1, save_interval=1, log_root=str(tmp_path), run_name="base",
+      ppo=PPOConfig(num_mini_batches=1, num_learning_epochs=1),
     )
   )  # fmt: skip
   with pytest.raises(FileNotFoundError, match="nope"):
@@ -334,10 +334,10 @@ def test_finetune_with_gtsam_end_to_end_writes_checkpoint(tmp_path):
   infos = ckpt["infos"]
   assert infos["bridge"] == {"t": 16, "alpha": 1.0}  # 8 steps x 2 envs, T_bridge 8
   ft = infos["finetune"]
-  assert (ft["learning_rate"], ft["num_learning_epochs"], ft["num_mini_batches"], ft["external"]) == (1e-5, 3, 2, "gtsam")
+  assert (ft["ppo"]["learning_rate"], ft["ppo"]["num_learning_epochs"], ft["ppo"]["num_mini_batches"], ft["external"]) == (1e-5, 3, 2, "gtsam")
   assert tuple(ft["gtsam"]["odom_sigma"]) == PAPER_ODOM_SIGMA and ft["gtsam"]["keyframe_max_steps"] == 1
   assert ckpt["optimizer_state_dict"]["param_groups"][0]["lr"] == 1e-5
-  assert infos["config"]["ppo"]["learning_rate"] == 1e-5 and infos["config"]["num_envs"] == 2
+  assert infos["config"]["ppo"]["learning_rate"] == 1e-5 and infos["config"]["env"]["sim"]["num_envs"] == 2
   assert (run / "config.json").is_file()
   rows = [__import__("json").loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
   assert len(rows) == 1

@@ -6,8 +6,7 @@ import numpy as np
 from PIL import Image
 
 from aslam.demo import demo
-from aslam.env.config import EnvConfig
-from aslam.rl.config import TrainConfig
+from aslam.rl.config import train_config
 from aslam.rl.train import train
 
 
@@ -18,14 +17,12 @@ def _busy_png(path) -> None:
 
 
 def test_demo_with_slam_writes_png(tmp_path):
-  png = demo(out=tmp_path, num_worlds=2, steps=25, device="cpu")
+  png = demo(out=tmp_path, num_envs=2, steps=25, device="cpu")
   assert png.exists()
   _busy_png(png)
 
 
 def test_demo_runs_a_checkpoint(tmp_path):
-  run = train(
-    TrainConfig(device="cpu", num_envs=2, iterations=1, steps_per_env=4, log_root=str(tmp_path / "runs"), run_name="t", env=EnvConfig(slam="toy"))
-  )
-  png = demo(out=tmp_path / "demo", num_worlds=2, steps=10, device="cpu", checkpoint=run / "model_1.pt")
+  run = train(train_config(device="cpu", num_envs=2, slam="toy", iterations=1, steps_per_env=4, log_root=str(tmp_path / "runs"), run_name="t"))
+  png = demo(out=tmp_path / "demo", num_envs=2, steps=10, device="cpu", checkpoint=run / "model_1.pt")
   _busy_png(png)

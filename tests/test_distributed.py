@@ -17,11 +17,11 @@ SCRIPT = textwrap.dedent(
   """
   import os, sys, torch
   from aslam.env.config import EnvConfig
-  from aslam.rl.config import TrainConfig, resolve
+  from aslam.rl.config import resolve, train_config
   from aslam.rl.train import build
 
   out = sys.argv[1]
-  cfg = resolve(TrainConfig(distributed=True, device="cpu", num_envs=2, steps_per_env=4, seed=3, env=EnvConfig(slam="toy")))
+  cfg = resolve(train_config(distributed=True, device="cpu", num_envs=2, steps_per_env=4, seed=3, slam="toy"))
   env, runner = build(cfg, log_dir=None, progress=lambda s: None)
   init = {k: v.clone() for k, v in runner.alg.actor.state_dict().items()}
   spawn = env.sim.pose.clone()

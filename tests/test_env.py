@@ -19,7 +19,7 @@ STILL = torch.tensor([[-8.0, 0.0]] * N)  # v = 0.2 (1 + tanh -8) ~ 5e-8 m/s
 
 @pytest.fixture(scope="module")
 def sim() -> BatchSim:
-  return BatchSim(SimConfig(num_worlds=N, device="cpu", seed=3))
+  return BatchSim(SimConfig(num_envs=N, device="cpu", seed=3))
 
 
 def _env(sim: BatchSim, **kw) -> ActiveSlamEnv:

@@ -284,12 +284,11 @@ def test_policy_agent_from_a_checkpoint(tmp_path):
   from rsl_rl.utils import resolve_class
   from tensordict import TensorDict
 
-  from aslam.env import EnvConfig
   from aslam.eval.agents import PolicyAgent
-  from aslam.rl.config import TrainConfig, resolve, rsl_rl_cfg, to_dict
+  from aslam.rl.config import resolve, rsl_rl_cfg, to_dict, train_config
 
   # a freshly initialized actor saved the way `aslam train` does, then loaded through aslam.rl.export.load_policy
-  cfg = resolve(TrainConfig(device="cpu", num_envs=2, env=EnvConfig(slam="toy")))
+  cfg = resolve(train_config(device="cpu", num_envs=2, slam="toy"))
   tcfg = rsl_rl_cfg(cfg, privileged=False)
   cls, kw = resolve_class(tcfg["actor"])
   actor = cls(TensorDict({"policy": torch.zeros(1, 130)}, batch_size=[1]), tcfg["obs_groups"], "actor", 2, **kw)

@@ -12,17 +12,16 @@ import torch
 from rsl_rl.utils import resolve_class
 from tensordict import TensorDict
 
-from aslam.env import EnvConfig
 from aslam.env.config import action_to_command
 from aslam.rl.checkpoint import load_checkpoint
-from aslam.rl.config import TrainConfig, resolve, rsl_rl_cfg, to_dict
+from aslam.rl.config import resolve, rsl_rl_cfg, to_dict, train_config
 from aslam.rl.export import export, load_policy
 
 
 def _checkpoint(path: Path, variant: str = "uncertainty") -> Path:
   """An aslam checkpoint of a random actor whose observation normalizer has non-trivial statistics."""
   torch.manual_seed(0)
-  cfg = resolve(TrainConfig(device="cpu", num_envs=4, variant=variant, env=EnvConfig(slam="toy")))
+  cfg = resolve(train_config(device="cpu", num_envs=4, variant=variant, slam="toy"))
   dim = 130 if variant == "uncertainty" else 129
   obs = TensorDict({"policy": torch.zeros(1, dim)}, batch_size=[1])
   tcfg = rsl_rl_cfg(cfg, privileged=False)

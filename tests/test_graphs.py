@@ -21,7 +21,7 @@ def test_capture_sequences_use_the_shared_capture(monkeypatch):
   # a subclass must not shadow the one-argument GraphRunner._capture (that broke every CUDA run once)
   assert BatchSim._capture is fake_capture and WarpSlam._capture is fake_capture
 
-  sim = BatchSim(SimConfig(scene="env1", num_worlds=2, device="cpu", capture_graph=False))
+  sim = BatchSim(SimConfig(scene="env1", num_envs=2, device="cpu", capture_graph=False))
   slam = WarpSlam(SlamConfig(capture_graph=False), 2, sim.lidar.angles_np, sim.robot.lidar_pos, device="cpu")
   sim._capture_graphs()
   slam._capture_graphs()

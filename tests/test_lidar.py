@@ -98,7 +98,7 @@ def analytic_scan(poses: np.ndarray) -> np.ndarray:
 
 
 def set_poses(sim: BatchSim, poses: np.ndarray) -> None:
-  sim.reset(torch.arange(sim.nworld), torch.as_tensor(np.asarray(poses), dtype=torch.float32))
+  sim.reset(torch.arange(sim.num_envs), torch.as_tensor(np.asarray(poses), dtype=torch.float32))
 
 
 def f32_poses(poses) -> np.ndarray:
@@ -115,7 +115,7 @@ def room(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def sim(room, device) -> BatchSim:
-  return BatchSim(SimConfig(scene=str(room), num_worlds=NW, device=device, seed=3, spawn_candidates=64))
+  return BatchSim(SimConfig(scene=str(room), num_envs=NW, device=device, seed=3, spawn_candidates=64))
 
 
 def random_room_poses(rng: np.random.Generator, k: int) -> np.ndarray:
@@ -226,13 +226,13 @@ def test_noise_is_fresh_each_scan(sim):
 def test_lidar_config_validation(room, device):
   for bad in (LidarConfig(n_beams=1), LidarConfig(min_range=2.0, max_range=1.0), LidarConfig(backend="optix")):
     with pytest.raises(ValueError):
-      BatchSim(SimConfig(scene=str(room), num_worlds=1, device=device, lidar=bad, spawn_candidates=8))
+      BatchSim(SimConfig(scene=str(room), num_envs=1, device=device, lidar=bad, spawn_candidates=8))
 
 
 def test_backend_parity_env1(device):
   """MJWarp's own ``rays`` gives the same true distances as the shared-BVH mesh backend (1e-4 m)."""
-  mesh = BatchSim(SimConfig(scene="env1", num_worlds=NW, device=device, seed=5))
-  ref = BatchSim(SimConfig(scene="env1", num_worlds=NW, device=device, seed=5, lidar=LidarConfig(backend="mjwarp")))
+  mesh = BatchSim(SimConfig(scene="env1", num_envs=NW, device=device, seed=5))
+  ref = BatchSim(SimConfig(scene="env1", num_envs=NW, device=device, seed=5, lidar=LidarConfig(backend="mjwarp")))
   rng = np.random.default_rng(5)
   for _ in range(3):
     poses = mesh.spawn_poses_np[rng.choice(len(mesh.spawn_poses_np), NW, replace=False)]

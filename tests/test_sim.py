@@ -108,7 +108,7 @@ def room(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def sim(device) -> BatchSim:
   """Env1, 8 worlds, default configuration (odometry noise on, IMU noise off)."""
-  return BatchSim(SimConfig(scene="env1", num_worlds=8, device=device, seed=0))
+  return BatchSim(SimConfig(scene="env1", num_envs=8, device=device, seed=0))
 
 
 # Env1's free band north of the three top blocks: y in [2.34, 4.64] (bumps included), x in [-4.64, 4.64];
@@ -220,7 +220,7 @@ def test_wall_collision_never_passes_through(room, device, substeps):
   the collision flag is 0 while clear and 1 while touching. With 2 substeps a robot can touch a
   wall at the first substep and bounce clear by the second (the flag then rightly says 1), so
   'clear' must hold before the step by more than one step of travel (0.5 m/s x 0.1 s)."""
-  sim = BatchSim(SimConfig(scene=str(room), num_worlds=4, device=device, spawn_candidates=64, substeps=substeps))
+  sim = BatchSim(SimConfig(scene=str(room), num_envs=4, device=device, spawn_candidates=64, substeps=substeps))
   margin_before = 0.005 if substeps == 5 else 0.055
   # deepest penetration: what one substep travels at the wheel-speed limit (0.495 m/s x 0.05 s with
   # 2 substeps), measured 0.7 cm / 2.4 cm; walls are at least 0.1 m thick
@@ -262,7 +262,7 @@ RESET_POSES = np.array([[0.5, 3.4, -0.7], [-4.5, 2.0, math.pi]])  # for worlds 1
 @pytest.fixture(scope="module")
 def twins(device) -> tuple[BatchSim, BatchSim, BatchSim]:
   """Two env1 simulators with seed 0 and one with seed 1."""
-  return tuple(BatchSim(SimConfig(scene="env1", num_worlds=4, device=device, seed=s)) for s in (0, 0, 1))
+  return tuple(BatchSim(SimConfig(scene="env1", num_envs=4, device=device, seed=s)) for s in (0, 0, 1))
 
 
 def outputs(sim: BatchSim) -> dict[str, np.ndarray]:
@@ -319,7 +319,7 @@ def test_reset_sampling_is_seeded(twins):
 
 def test_reset_masked_equals_reset(device):
   """reset_masked(mask, poses) does what reset(ids, poses[ids]) does; rows of unmasked worlds are ignored."""
-  a, b = (BatchSim(SimConfig(scene="env1", num_worlds=4, device=device, seed=2, spawn_candidates=256)) for _ in range(2))
+  a, b = (BatchSim(SimConfig(scene="env1", num_envs=4, device=device, seed=2, spawn_candidates=256)) for _ in range(2))
   for s in (a, b):
     s.reset(torch.arange(4), t32(TWIN_POSES))
     for _ in range(3):
@@ -413,7 +413,7 @@ def poly_clearance(p: np.ndarray, q: np.ndarray) -> np.ndarray:
 def test_spawn_poses_never_in_collision(scene, device):
   """1000 spawn samples: MJWarp finds no contact at any, every beam hits at a positive distance,
   and (maze scenes) the footprint keeps the spawn margin from every obstacle in 2D."""
-  sim = BatchSim(SimConfig(scene=scene, num_worlds=8, device=device, seed=0, substeps=1))
+  sim = BatchSim(SimConfig(scene=scene, num_envs=8, device=device, seed=0, substeps=1))
   poses = sim.sample_spawn(1000)
   assert len(torch.unique(poses, dim=0)) > 700  # 1000 draws among 4096 candidates: ~890 distinct expected
   for k in range(0, 1000, 8):
@@ -456,25 +456,25 @@ def test_poly_clearance_reference():
 
 def test_bad_scene_input(tmp_path, device):
   with pytest.raises(SceneError, match="unknown scene 'env9'"):
-    BatchSim(SimConfig(scene="env9", num_worlds=1, device=device))
+    BatchSim(SimConfig(scene="env9", num_envs=1, device=device))
   with pytest.raises(SceneError, match="not found"):
-    BatchSim(SimConfig(scene=str(tmp_path / "absent.xml"), num_worlds=1, device=device))
+    BatchSim(SimConfig(scene=str(tmp_path / "absent.xml"), num_envs=1, device=device))
   with pytest.raises(SceneError, match="folder"):
-    BatchSim(SimConfig(scene=str(tmp_path), num_worlds=1, device=device))
+    BatchSim(SimConfig(scene=str(tmp_path), num_envs=1, device=device))
   broken = tmp_path / "broken.xml"
   broken.write_text('<mujoco><worldbody><geom type="box" size="1 1 1"></worldbody>')
   with pytest.raises(SceneError, match="broken.xml"):
-    BatchSim(SimConfig(scene=str(broken), num_worlds=1, device=device))
+    BatchSim(SimConfig(scene=str(broken), num_envs=1, device=device))
   bad_ref = tmp_path / "bad_ref.xml"
   bad_ref.write_text('<mujoco><worldbody><geom type="mesh" mesh="nope"/></worldbody></mujoco>')
   with pytest.raises(SceneError, match="bad_ref.xml"):
-    BatchSim(SimConfig(scene=str(bad_ref), num_worlds=1, device=device))
+    BatchSim(SimConfig(scene=str(bad_ref), num_envs=1, device=device))
 
 
 @pytest.mark.parametrize("n", [0, -3])
-def test_num_worlds_must_be_positive(n, device):
-  with pytest.raises(ValueError, match="num_worlds"):
-    BatchSim(SimConfig(scene="env1", num_worlds=n, device=device))
+def test_num_envs_must_be_positive(n, device):
+  with pytest.raises(ValueError, match="num_envs"):
+    BatchSim(SimConfig(scene="env1", num_envs=n, device=device))
 
 
 CORNER_POSES = np.array([[1.8, 1.3, math.pi / 4], [-1.8, -1.3, -3 * math.pi / 4]])
@@ -483,7 +483,7 @@ CORNER_POSES = np.array([[1.8, 1.3, math.pi / 4], [-1.8, -1.3, -3 * math.pi / 4]
 @pytest.mark.parametrize(("kw", "needle"), [({"nconmax": 1}, "contact buffer overflow"), ({"njmax": 2}, "constraint buffer overflow")])
 def test_buffer_overflow_is_reported(room, device, kw, needle):
   """Robots pushed into corners need more contacts / rows than a tiny buffer holds: check() raises."""
-  sim = BatchSim(SimConfig(scene=str(room), num_worlds=2, device=device, spawn_candidates=16, overflow_check_every=1000, **kw))
+  sim = BatchSim(SimConfig(scene=str(room), num_envs=2, device=device, spawn_candidates=16, overflow_check_every=1000, **kw))
   sim.reset(torch.arange(2), t32(CORNER_POSES))
   sim.check()  # nothing has overflowed yet
   for _ in range(8):
@@ -500,7 +500,7 @@ def test_buffer_overflow_is_reported(room, device, kw, needle):
 
 def test_overflow_raises_from_step(room, device):
   """With the periodic check every 3 steps, step() itself raises once the buffer overflowed."""
-  sim = BatchSim(SimConfig(scene=str(room), num_worlds=2, device=device, spawn_candidates=16, nconmax=1, overflow_check_every=3))
+  sim = BatchSim(SimConfig(scene=str(room), num_envs=2, device=device, spawn_candidates=16, nconmax=1, overflow_check_every=3))
   sim.reset(torch.arange(2), t32(CORNER_POSES))
   with pytest.raises(SimOverflowError):
     for _ in range(12):

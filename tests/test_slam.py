@@ -96,7 +96,7 @@ def env1_run():
   """600 steps of a wandering robot in env1 with the paper's lidar noise (2 worlds) and an
   odometry noisy enough that dead reckoning drifts (0.3 % heading noise per step)."""
   n = 2
-  sim = BatchSim(SimConfig(scene="env1", num_worlds=n, device="cpu", seed=4, spawn_margin=0.3, odom_noise=(0.002, 0.05, 0.003, 0.05)))
+  sim = BatchSim(SimConfig(scene="env1", num_envs=n, device="cpu", seed=4, spawn_margin=0.3, odom_noise=(0.002, 0.05, 0.003, 0.05)))
   slam = WarpSlam(SlamConfig(), n, sim.lidar.angles_np, sim.robot.lidar_pos, device="cpu")
   slam.reset(torch.arange(n), sim.pose.clone())
   err, odo_err, coll = [], [], []
@@ -125,7 +125,7 @@ def test_tracking_error_bounded_on_env1(env1_run):
 
 def test_covariance_grows_without_scans_and_shrinks_when_they_return():
   n = 1
-  sim = BatchSim(SimConfig(scene="env1", num_worlds=n, device="cpu", seed=2, spawn_margin=0.3))
+  sim = BatchSim(SimConfig(scene="env1", num_envs=n, device="cpu", seed=2, spawn_margin=0.3))
   slam = WarpSlam(SlamConfig(), n, sim.lidar.angles_np, sim.robot.lidar_pos, device="cpu")
   slam.reset(torch.arange(n), sim.pose.clone())
   blind = torch.full_like(sim.ranges, sim.cfg.lidar.max_range)  # every beam: no return
@@ -166,7 +166,7 @@ def test_corridor_variance_is_larger_along_the_corridor(tmp_path):
   """A 30 m featureless corridor (ends beyond the lidar's 10 m): the newest pose is less certain
   along the corridor (x) than across it (y) (measured 1.5x; the estimate also lags the robot along
   the corridor there, docs/slam.md 'Limits')."""
-  sim = BatchSim(SimConfig(scene=str(_corridor_scene(tmp_path)), num_worlds=1, device="cpu", seed=0))
+  sim = BatchSim(SimConfig(scene=str(_corridor_scene(tmp_path)), num_envs=1, device="cpu", seed=0))
   sim.reset(torch.tensor([0]), torch.tensor([[-2.0, 0.0, 0.0]]))
   slam = WarpSlam(SlamConfig(grid_size=(64, 400), grid_origin=(-20.0, -3.2)), 1, sim.lidar.angles_np, sim.robot.lidar_pos, device="cpu")
   slam.reset(torch.tensor([0]), sim.pose.clone())
@@ -182,7 +182,7 @@ def test_per_env_isolation_and_degenerate_scans():
   """Resetting env 1 and feeding degenerate scans to envs 2-4 leaves env 0 bit-identical to a
   twin; degenerate scans give finite poses, covariances and U, and are counted."""
   n = 5
-  sim = BatchSim(SimConfig(scene="env2", num_worlds=n, device="cpu", seed=1, spawn_margin=0.3))
+  sim = BatchSim(SimConfig(scene="env2", num_envs=n, device="cpu", seed=1, spawn_margin=0.3))
   a = WarpSlam(SlamConfig(), n, sim.lidar.angles_np, sim.robot.lidar_pos, device="cpu")
   b = WarpSlam(SlamConfig(), n, sim.lidar.angles_np, sim.robot.lidar_pos, device="cpu")
   start = sim.pose.clone()

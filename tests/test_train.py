@@ -10,9 +10,8 @@ import pytest
 import torch
 
 from aslam.cli import main
-from aslam.env import EnvConfig
 from aslam.rl.checkpoint import load_checkpoint
-from aslam.rl.config import PPOConfig, TrainConfig, from_dict, resolve, rsl_rl_cfg, to_dict
+from aslam.rl.config import PPOConfig, TrainConfig, from_dict, resolve, rsl_rl_cfg, to_dict, train_config
 from aslam.rl.train import benchmark_throughput, format_benchmark, train
 
 SMALL = [
@@ -22,12 +21,12 @@ SMALL = [
 
 
 def test_paper_defaults_reach_rsl_rl():
-  cfg = resolve(TrainConfig(device="cpu", num_envs=64, env=EnvConfig(slam="toy")))
+  cfg = resolve(train_config(device="cpu", num_envs=64, slam="toy"))
   d = rsl_rl_cfg(cfg, privileged=False)
   a = d["algorithm"]
   assert (a["learning_rate"], a["schedule"], a["gamma"], a["lam"], a["clip_param"]) == (3e-4, "fixed", 0.999, 0.95, 0.2)
   assert (a["entropy_coef"], a["num_learning_epochs"], a["num_mini_batches"], a["max_grad_norm"]) == (0.005, 4, 25, 0.5)
-  assert d["num_steps_per_env"] == 512 and cfg.iterations == 500
+  assert d["num_steps_per_env"] == 512 and cfg.run.iterations == 500
   act = d["actor"]
   assert act["class_name"] == "aslam.rl.models:RNNModel" and act["rnn_type"] == "gru" and act["rnn_hidden_dim"] == 256 and act["rnn_num_layers"] == 1
   assert act["hidden_dims"] == [256, 256] and act["activation"] == "elu" and act["obs_normalization"]
@@ -35,10 +34,15 @@ def test_paper_defaults_reach_rsl_rl():
   assert d["obs_groups"] == {"actor": ["policy"], "critic": ["policy"]}
   assert rsl_rl_cfg(cfg, privileged=True)["obs_groups"]["critic"] == ["policy", "privileged"]
   # the top-level fields are copied into the env config; the config survives a JSON round trip
-  assert cfg.env.sim.num_worlds == 64 and cfg.env.sim.device == "cpu" and cfg.env.sim.scene == "env1"
+  assert cfg.env.sim.num_envs == 64 and cfg.env.sim.device == "cpu" and cfg.env.sim.scene == "env1"
   assert from_dict(TrainConfig, json.loads(json.dumps(to_dict(cfg)))) == cfg
   # fewer envs than mini-batches: clamped (recurrent mini-batches split the envs)
-  assert rsl_rl_cfg(dataclasses.replace(cfg, num_envs=4), privileged=False)["algorithm"]["num_mini_batches"] == 4
+  assert (
+    rsl_rl_cfg(dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, sim=dataclasses.replace(cfg.env.sim, num_envs=4))), privileged=False)[
+      "algorithm"
+    ]["num_mini_batches"]
+    == 4
+  )
 
 
 def test_sync_free_hidden_reset_matches_rsl_rl():
@@ -66,14 +70,14 @@ def test_two_iterations_checkpoint_then_resume(tmp_path: Path):
   assert (run / "model_1.pt").is_file() and (run / "model_2.pt").is_file()
   assert list(run.glob("events.out.tfevents.*")), "tensorboard events missing"
   cfg = json.loads((run / "config.json").read_text())
-  assert cfg["num_envs"] == 4 and cfg["env"]["sim"]["num_worlds"] == 4 and cfg["ppo"]["learning_rate"] == 3e-4
+  assert "num_envs" not in cfg and cfg["env"]["sim"]["num_envs"] == 4 and cfg["ppo"]["learning_rate"] == 3e-4
   ck = load_checkpoint(run / "model_2.pt", require=())
   assert ck["iter"] == 2 and ck["infos"]["obs_dims"] == {"policy": 130}
   assert not list(run.glob(".*tmp*")), "a temporary checkpoint was left behind"
   # resume from the newest checkpoint under the root: the count continues at 3, in the same folder
-  base = TrainConfig(num_envs=4, device="cpu", steps_per_env=8, save_interval=1, log_root=str(root), env=EnvConfig(slam="toy"))
+  base = train_config(num_envs=4, device="cpu", slam="toy", steps_per_env=8, save_interval=1, log_root=str(root))
   base = dataclasses.replace(base, ppo=PPOConfig(num_mini_batches=2, num_learning_epochs=1))
-  out = train(dataclasses.replace(base, resume="latest", iterations=1))
+  out = train(dataclasses.replace(base, resume="latest", run=dataclasses.replace(base.run, iterations=1)))
   assert out == run
   ck3 = load_checkpoint(run / "model_3.pt", require=())
   assert ck3["iter"] == 3
@@ -81,30 +85,48 @@ def test_two_iterations_checkpoint_then_resume(tmp_path: Path):
   w2, w3 = ck["actor_state_dict"]["mlp.0.weight"], ck3["actor_state_dict"]["mlp.0.weight"]
   assert not torch.equal(w2, w3)
   # a wall-clock limit stops the run early, checkpointing where it stopped (5 asked, 1 run)
-  train(dataclasses.replace(base, resume="latest", iterations=5, time_limit_min=1e-6))
+  train(dataclasses.replace(base, resume="latest", run=dataclasses.replace(base.run, iterations=5, time_limit_min=1e-6)))
   assert load_checkpoint(run / "model_4.pt", require=())["iter"] == 4
   assert not (run / "model_5.pt").exists()
   with pytest.raises(ValueError, match="time_limit_min"):
-    train(dataclasses.replace(base, iterations=1, time_limit_min=-1.0))
+    train(dataclasses.replace(base, run=dataclasses.replace(base.run, iterations=1, time_limit_min=-1.0)))
   # an incompatible resume is refused with the reason
   with pytest.raises(ValueError, match="variant"):
-    train(dataclasses.replace(base, resume=str(run / "model_3.pt"), iterations=1, variant="exploratory"))
+    train(dataclasses.replace(base, resume=str(run / "model_3.pt"), env=dataclasses.replace(base.env, variant="exploratory")))
 
 
 def test_missing_checkpoint_is_a_clear_error_and_writes_nothing(tmp_path: Path):
   root = tmp_path / "runs"
   missing = tmp_path / "nope" / "model_7.pt"
   with pytest.raises(FileNotFoundError, match="model_7.pt"):
-    train(TrainConfig(resume=str(missing), log_root=str(root), device="cpu", num_envs=4, env=EnvConfig(slam="toy")))
+    train(train_config(resume=str(missing), log_root=str(root), device="cpu", num_envs=4, slam="toy"))
   with pytest.raises(FileNotFoundError, match="latest"):
-    train(TrainConfig(resume="latest", log_root=str(root), device="cpu", num_envs=4, env=EnvConfig(slam="toy")))
+    train(train_config(resume="latest", log_root=str(root), device="cpu", num_envs=4, slam="toy"))
   assert not root.exists()
 
 
 def test_benchmark_hook_reports_stages():
-  cfg = TrainConfig(num_envs=4, device="cpu", steps_per_env=4, env=EnvConfig(slam="toy"), ppo=PPOConfig(num_mini_batches=2, num_learning_epochs=1))
+  cfg = train_config(num_envs=4, device="cpu", slam="toy", steps_per_env=4, ppo=PPOConfig(num_mini_batches=2, num_learning_epochs=1))
   r = benchmark_throughput(cfg, iterations=1, warmup=1)
   assert r["env_steps_per_s"] > 0 and r["num_envs"] == 4
   assert set(r["stages_us_per_step"]) == {"env/sim", "env/slam", "env/reward", "env/reset_obs", "policy", "update"}
   assert sum(r["stages_share"].values()) == pytest.approx(1.0)
   assert "env-steps/s" in format_benchmark(r)
+
+
+def test_shipped_policy_with_the_old_config_layout_loads():
+  """The shipped policy was written before one-name-per-setting (sim.num_worlds, top-level scene/num_envs/...,
+  run fields at the top): from_dict maps them onto today's fields."""
+
+  from aslam.rl.export import load_policy
+  from aslam.rl.runner import find_checkpoint
+
+  path = find_checkpoint("env1_uncertainty")
+  saved = load_checkpoint(path, require=())["infos"]["config"]
+  assert "num_worlds" in saved["env"]["sim"] and "scene" in saved and "iterations" in saved  # the legacy layout
+  _, cfg, _ = load_policy(path)
+  assert cfg.env.sim.num_envs == saved["env"]["sim"]["num_worlds"] == 4096 and cfg.num_envs == 4096
+  assert (cfg.scene, cfg.variant, cfg.seed, cfg.device) == ("env1", "uncertainty", 0, "cuda:0")
+  assert (cfg.run.iterations, cfg.run.steps_per_env, cfg.run.run_name) == (200, 128, "env1") and cfg.env.toy_slam.seed == 0
+  with pytest.raises(ValueError, match="unknown fields"):
+    from_dict(TrainConfig, {**to_dict(cfg), "bogus": 1})

@@ -588,7 +588,7 @@ def test_lidar_distances_y_up_cm_rotated_instanced(tmp_path: Path) -> None:
   report = convert_usd(tmp_path / "room.usda", xml, ConvertConfig(verify_mjwarp=True, spawn=((-0.5, -0.5, 0.5, 0.5),)))
   assert report.geoms["usd_ground"] == 1 and report.meters_per_unit == 0.01 and report.up_axis == "Y"
 
-  sim = BatchSim(SimConfig(scene=str(xml), num_worlds=2, device="cpu"))
+  sim = BatchSim(SimConfig(scene=str(xml), num_envs=2, device="cpu"))
   poses = np.array([[0.2, -0.3, 0.5], [-0.4, 0.4, -2.0]])
   import torch
 

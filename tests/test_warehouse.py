@@ -161,7 +161,7 @@ def test_scene_conventions(composed, stage) -> None:
 def sim():
   from aslam.sim import BatchSim, SimConfig
 
-  return BatchSim(SimConfig(scene="warehouse", num_worlds=2, device="cpu", spawn_candidates=256))
+  return BatchSim(SimConfig(scene="warehouse", num_envs=2, device="cpu", spawn_candidates=256))
 
 
 def _lidar_origin(sim, x: float, y: float, yaw: float) -> np.ndarray:

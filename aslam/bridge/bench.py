@@ -82,7 +82,7 @@ def _run(env, actions: torch.Tensor, warmup: int) -> dict[str, float]:
 
 def bench(cfg: BenchConfig) -> str:
   """Runs the three configurations and returns a markdown table."""
-  ecfg = EnvConfig(sim=SimConfig(num_worlds=cfg.num_envs, device=cfg.device, seed=cfg.seed), slam="warp")
+  ecfg = EnvConfig(sim=SimConfig(num_envs=cfg.num_envs, device=cfg.device, seed=cfg.seed), slam="warp")
   actions = _actions(cfg.num_envs, cfg.warmup + cfg.steps, cfg.seed)
   sim = BatchSim(ecfg.sim)
   rows = []

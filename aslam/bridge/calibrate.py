@@ -109,7 +109,7 @@ def calibrate(cfg: CalibrateConfig) -> str:
   """Runs the rollout and returns the markdown tables (module docstring)."""
   from aslam.gtsam_backend import GtsamSlam
 
-  ecfg = EnvConfig(sim=SimConfig(num_worlds=cfg.num_envs, device="cpu", seed=cfg.seed), slam="warp", episode_length=cfg.episode_length)
+  ecfg = EnvConfig(sim=SimConfig(num_envs=cfg.num_envs, device="cpu", seed=cfg.seed), slam="warp", episode_length=cfg.episode_length)
   policy = None
   if cfg.checkpoint:
     from aslam.rl.export import load_policy
@@ -125,7 +125,7 @@ def calibrate(cfg: CalibrateConfig) -> str:
     mount = (float(sim.robot.lidar_pos[0]), float(sim.robot.lidar_pos[1]))
     for name, over in VARIANTS.items():
       g = GtsamSlamConfig(num_workers=0, min_range=sim.cfg.lidar.min_range, max_range=sim.cfg.lidar.max_range, **over)
-      taps[name] = GtsamSlam(sim.nworld, beam_angles=angles, mount=mount, cfg=g)
+      taps[name] = GtsamSlam(sim.num_envs, beam_angles=angles, mount=mount, cfg=g)
     return _Tap(make_slam_backend(ecfg, sim), taps)
 
   env = ActiveSlamEnv(ecfg, slam=make)

@@ -12,6 +12,7 @@ from typing import Annotated, Literal
 import tyro
 
 from aslam.gtsam_backend.config import PAPER_ODOM_SIGMA, GtsamSlamConfig
+from aslam.rl.config import PPOConfig, RunConfig
 from aslam.slam.toy import ToySlamConfig
 
 __all__ = ["BridgeConfig", "FinetuneConfig", "default_gtsam_config"]
@@ -64,7 +65,7 @@ def default_gtsam_config() -> GtsamSlamConfig:
   that its D-optimality lands in the fixed U normalization calibrated on the Warp SLAM (with the
   default noise D is about 1e-4 and U_new sits at 0), and a keyframe every step, which removes the
   between-keyframe sawtooth that this noise model makes (U swinging about 0.2 -> 0.8 -> 0.2 every
-  10 steps) at about 10x the cost per step (7 against 0.6 ms per env-step, measured)."""
+  10 steps) at about ten times the cost per step (docs/bridge.md)."""
   return GtsamSlamConfig(odom_sigma=PAPER_ODOM_SIGMA, keyframe_max_steps=1)
 
 
@@ -78,34 +79,21 @@ class FinetuneConfig:
   """External SLAM that provides U_new: 'gtsam' (GtsamSlam, CPU worker processes) or 'toy'
   (GroundTruthNoiseSlam with the ``toy`` noise)."""
   num_envs: int = 16
-  """Parallel robots (the release fine-tunes with 4)."""
-  iterations: int = 100
-  """PPO iterations of this fine-tune."""
-  steps_per_env: int = 512
-  """Rollout length per env per iteration."""
-  learning_rate: float = 1e-5
-  """Adam learning rate (release fine-tune: 1e-5, fixed)."""
-  num_learning_epochs: int = 3
-  """PPO epochs per iteration (release fine-tune: 3)."""
-  num_mini_batches: int = 2
-  """Mini-batches per epoch (release fine-tune: 2; recurrent batches split the envs)."""
+  """Parallel robots (the release fine-tunes with 4); replaces the checkpoint's env.sim.num_envs."""
   seed: int = 0
-  """Seeds torch, the sim (spawns, sensor noise), the toy SLAMs."""
+  """Seeds torch, the sim (spawns, sensor noise), the toy SLAMs; replaces the checkpoint's env.sim.seed."""
   device: str | None = None
-  """'cpu', 'cuda:0', ...; None picks CUDA when present."""
+  """'cpu', 'cuda:0', ...; None picks CUDA when present; replaces the checkpoint's env.sim.device."""
   scene: str | None = None
-  """Scene to fine-tune in; None keeps the checkpoint's."""
+  """Scene to fine-tune in; None keeps the checkpoint's env.sim.scene."""
+  run: Annotated[RunConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=lambda: RunConfig(iterations=100, save_interval=25))
+  """Length and output of the fine-tune, as for ``aslam train`` (flags without prefix: --iterations, --log-root, ...)."""
+  ppo: PPOConfig = field(default_factory=lambda: PPOConfig(learning_rate=1e-5, num_learning_epochs=3, num_mini_batches=2))
+  """The fine-tune's PPO step (replaces the checkpoint's; defaults: the release's fine-tune, lr 1e-5 fixed,
+  3 epochs, 2 mini-batches; recurrent batches split the envs)."""
   uncertainty_mode: Literal["checkpoint", "fixed", "episode"] = "checkpoint"
   """U normalization for both sources: the checkpoint's (default), or override with 'fixed' /
   'episode'. U_old and U_new always share one UncertaintyConfig."""
-  save_interval: int = 25
-  """Write model_<k>.pt every this many iterations (and always at the end)."""
-  log_root: str = "runs"
-  """Folder holding one sub-folder per run."""
-  run_name: str = ""
-  """Run folder name; empty: <date>_<time>_finetune_<external>[_abrupt]."""
-  init_at_random_ep_len: bool = True
-  """Start the first episodes at random lengths so that time-outs do not all fall on one step."""
   bridge: Annotated[BridgeConfig, tyro.conf.arg(name="")] = field(default_factory=BridgeConfig)
   """The blend schedule and the external SLAM's asynchrony and faults (flags without prefix:
   --t-bridge, --abrupt, --lag, --timeout-s, ...)."""
@@ -116,9 +104,10 @@ class FinetuneConfig:
   """Noise of the toy external backend (sd 0.2 m, 0.2 m, 0.2 rad: D = 0.04, U = 0.51 in the fixed normalization)."""
 
   def __post_init__(self) -> None:
-    if self.num_envs < 1 or self.iterations < 1 or self.steps_per_env < 1:
-      raise ValueError("num_envs, iterations and steps_per_env must be >= 1")
-    if self.learning_rate <= 0 or self.num_learning_epochs < 1 or self.num_mini_batches < 1:
-      raise ValueError("learning_rate must be > 0, num_learning_epochs and num_mini_batches >= 1")
+    if self.num_envs < 1:
+      raise ValueError(f"num_envs must be >= 1, got {self.num_envs}")
+    p = self.ppo
+    if p.learning_rate <= 0 or p.num_learning_epochs < 1 or p.num_mini_batches < 1:
+      raise ValueError("ppo.learning_rate must be > 0, ppo.num_learning_epochs and ppo.num_mini_batches >= 1")
     if self.external not in ("gtsam", "toy"):
       raise ValueError(f"external must be 'gtsam' or 'toy', got {self.external!r}")

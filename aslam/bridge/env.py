@@ -124,7 +124,7 @@ class BridgeEnv(ActiveSlamEnv):
     if not cfg.use_uncertainty:
       raise ValueError("the training bridge needs the 'uncertainty' variant (U in the observation and the reward), got 'exploratory'")
     sim = sim if sim is not None else BatchSim(cfg.sim)
-    n = sim.nworld
+    n = sim.num_envs
     self.external = AsyncExternalSlam(n, external(sim), bridge, sim.torch_device)
     try:
       inner = make_slam_backend(cfg, sim)

@@ -5,7 +5,7 @@
 
 The checkpoint's resolved TrainConfig gives the env (scene, U_old backend, reward, U
 normalization) and the policy architecture; ``FinetuneConfig`` overrides envs, seed, device,
-rollout length and the PPO step (lr 1e-5, 3 epochs, 2 mini-batches: the release's fine-tune).
+rollout length and the PPO step (``--ppo.*``; default lr 1e-5, 3 epochs, 2 mini-batches: the release's fine-tune).
 Actor and critic weights (observation normalizers included) are loaded; Adam starts fresh at
 the fine-tune learning rate (the checkpoint's moments belong to lr 3e-4 and the old U
 statistics) and the iteration count starts at 0.
@@ -57,31 +57,13 @@ def load_base_config(ckpt: Path) -> TrainConfig:
 
 def finetune_train_config(base: TrainConfig, ft: FinetuneConfig) -> TrainConfig:
   """The resolved TrainConfig of the fine-tune: the base run's env and policy with ``ft``'s envs, seed,
-  device, scene, rollout, iterations and PPO step (and U mode, if overridden)."""
+  device, scene, run and PPO step (and U mode, if overridden)."""
   env = base.env
   if ft.uncertainty_mode != "checkpoint":
     env = dataclasses.replace(env, uncertainty=dataclasses.replace(env.uncertainty, mode=ft.uncertainty_mode))
-  ppo = dataclasses.replace(
-    base.ppo, learning_rate=ft.learning_rate, num_learning_epochs=ft.num_learning_epochs, num_mini_batches=ft.num_mini_batches
-  )
-  cfg = dataclasses.replace(
-    base,
-    scene=ft.scene or base.scene,
-    num_envs=ft.num_envs,
-    seed=ft.seed,
-    device=ft.device,
-    iterations=ft.iterations,
-    steps_per_env=ft.steps_per_env,
-    save_interval=ft.save_interval,
-    log_root=ft.log_root,
-    run_name=ft.run_name,
-    resume=None,
-    init_at_random_ep_len=ft.init_at_random_ep_len,
-    bench=0,
-    env=env,
-    ppo=ppo,
-  )
-  return resolve(cfg)
+  sim = dataclasses.replace(env.sim, scene=ft.scene or env.sim.scene, num_envs=ft.num_envs, seed=ft.seed, device=ft.device)
+  env = dataclasses.replace(env, sim=sim)
+  return resolve(dataclasses.replace(base, run=ft.run, resume=None, bench=0, env=env, ppo=ft.ppo))
 
 
 class FinetuneRunner(AslamRunner):
@@ -114,8 +96,8 @@ def build_finetune(ft: FinetuneConfig, ckpt: Path, log_dir: Path | None, progres
   env = BridgeEnv(tcfg.env, ft.bridge, maker, sim=sim)
   try:
     ppo_cfg = rsl_rl_cfg(tcfg, privileged=env.privileged_dim > 0)
-    if ppo_cfg["algorithm"]["num_mini_batches"] < ft.num_mini_batches:
-      progress(f"note: {ft.num_mini_batches} mini-batches need as many envs; using {ppo_cfg['algorithm']['num_mini_batches']}")
+    if ppo_cfg["algorithm"]["num_mini_batches"] < ft.ppo.num_mini_batches:
+      progress(f"note: {ft.ppo.num_mini_batches} mini-batches need as many envs; using {ppo_cfg['algorithm']['num_mini_batches']}")
     infos: dict[str, Any] = {**checkpoint_infos(tcfg, env), "finetune": to_dict(ft), "base_checkpoint": str(ckpt)}
     runner = FinetuneRunner(env, ppo_cfg, log_dir=None if log_dir is None else str(log_dir), device=str(env.device), infos=infos, progress=progress)
     # weights only: a fresh optimizer at the fine-tune lr, iterations counted from 0; a slim
@@ -138,9 +120,9 @@ def _write_json(path: Path, data: dict) -> None:
 
 def finetune(cfg: Annotated[FinetuneConfig, tyro.conf.arg(name="")]) -> Path:
   """Fine-tune a trained policy against an external SLAM through the training bridge. Returns the run folder."""
-  ckpt = find_checkpoint(cfg.checkpoint, cfg.log_root)  # a missing checkpoint fails before anything is built
-  name = cfg.run_name or f"{datetime.datetime.now():%Y-%m-%d_%H-%M-%S}_finetune_{cfg.external}{'_abrupt' if cfg.bridge.abrupt else ''}"
-  run_dir = Path(cfg.log_root) / name
+  ckpt = find_checkpoint(cfg.checkpoint, cfg.run.log_root)  # a missing checkpoint fails before anything is built
+  name = cfg.run.run_name or f"{datetime.datetime.now():%Y-%m-%d_%H-%M-%S}_finetune_{cfg.external}{'_abrupt' if cfg.bridge.abrupt else ''}"
+  run_dir = Path(cfg.run.log_root) / name
   if run_dir.exists() and any(run_dir.glob("model_*.pt")):
     raise FileExistsError(f"run folder {run_dir} already holds checkpoints: pick another --run-name")
   env, runner, tcfg = build_finetune(cfg, ckpt, run_dir)
@@ -157,7 +139,7 @@ def finetune(cfg: Annotated[FinetuneConfig, tyro.conf.arg(name="")]) -> Path:
       f"run folder {run_dir} | fine-tune of {ckpt} | {env.num_envs} envs on {env.device} | U_old {tcfg.env.slam}, U_new {cfg.external} "
       f"({len(env.external.shards)} shards, lag {b.lag}) | {sched} | U mode {tcfg.env.uncertainty.mode}"
     )
-    runner.learn(cfg.iterations, init_at_random_ep_len=cfg.init_at_random_ep_len)
+    runner.learn(cfg.run.iterations, init_at_random_ep_len=cfg.run.init_at_random_ep_len)
   finally:
     env.close()
   return run_dir

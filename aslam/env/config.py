@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Annotated, Literal
 
 import torch
+import tyro
 
 from aslam.reward import RewardConfig
 from aslam.sim import SimConfig
@@ -42,8 +43,7 @@ def action_to_command(actions: torch.Tensor, cfg: ActionConfig) -> torch.Tensor:
 @dataclass(frozen=True)
 class EnvConfig:
   sim: SimConfig = field(default_factory=SimConfig)
-  """Simulator (scene, number of worlds, seed, device); the train CLI sets scene, num_worlds, seed and
-  device from its own fields."""
+  """Simulator (scene, number of envs, seed, device: CLI flags --scene, --num-envs, --seed, --device)."""
   slam: Literal["warp", "toy"] = "warp"
   """SLAM backend: 'warp' (aslam.slam.WarpSlam, the fixed-lag GPU SLAM) or 'toy'
   (GroundTruthNoiseSlam: true pose plus noise of a known covariance)."""
@@ -57,7 +57,7 @@ class EnvConfig:
   """Reward constants."""
   action: ActionConfig = field(default_factory=ActionConfig)
   """Action squashing into (v, w)."""
-  variant: Literal["uncertainty", "exploratory"] = "uncertainty"
+  variant: Annotated[Literal["uncertainty", "exploratory"], tyro.conf.arg(prefix_name=False)] = "uncertainty"
   """'uncertainty': U_t in the observation and the U reward terms; 'exploratory': neither, I = 1."""
   episode_length: int = 2048
   """Steps after which an episode times out (time_outs set, bootstrapped by PPO)."""

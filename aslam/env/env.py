@@ -67,18 +67,13 @@ def make_slam_backend(cfg: EnvConfig, sim: BatchSim) -> SlamBackend:
   if cfg.slam == "toy":
     t = cfg.toy_slam
     cov = growing_cov(t.sd, t.growth) if t.growth else torch.diag(torch.tensor(t.sd, dtype=torch.float32) ** 2)
-    return GroundTruthNoiseSlam(lambda: sim.pose, cov, seed=t.seed)
+    return GroundTruthNoiseSlam(lambda: sim.pose, cov, seed=sim.cfg.seed + t.seed)
   if cfg.slam == "warp":
-    try:
-      from aslam.slam import WarpSlam
-    except ImportError as e:
-      raise ImportError(
-        f"EnvConfig.slam='warp' needs aslam.slam.WarpSlam, which this checkout does not provide ({e}); "
-        "use the toy backend meanwhile (EnvConfig(slam='toy'), CLI: --env.slam toy)"
-      ) from e
+    from aslam.slam import WarpSlam
+
     return WarpSlam(
       cfg.warp_slam,
-      num_envs=sim.nworld,
+      num_envs=sim.num_envs,
       beam_angles=sim.lidar.angles_np,
       lidar_mount=sim.robot.lidar_pos,
       min_range=sim.cfg.lidar.min_range,
@@ -119,7 +114,7 @@ class ActiveSlamEnv(VecEnv):
   def __init__(self, cfg: EnvConfig, sim: BatchSim | None = None, slam: SlamBackend | SlamFactory | None = None):
     self.cfg = cfg
     self.sim = sim if sim is not None else BatchSim(cfg.sim)
-    self.num_envs = n = self.sim.nworld
+    self.num_envs = n = self.sim.num_envs
     self.num_actions = 2
     self.max_episode_length = cfg.episode_length
     self.device = dev = self.sim.torch_device

@@ -179,18 +179,18 @@ class SeenCells:
   """Per-world "seen" raster (N, H, W) uint8 on the device, accumulated from lidar scans.
 
   Args:
-    num_worlds: N.
+    num_envs: N.
     shape, origin, resolution: the raster geometry (``FreeSpaceRaster``).
     beam_angles: (B,) beam angles in the robot frame; lidar_mount: lidar position in the robot frame.
     max_range: readings are traced up to this range (a no-return reads max_range).
     device: torch device.
   """
 
-  def __init__(self, num_worlds: int, shape, origin, resolution: float, beam_angles, lidar_mount, max_range: float = 10.0, device="cpu"):
+  def __init__(self, num_envs: int, shape, origin, resolution: float, beam_angles, lidar_mount, max_range: float = 10.0, device="cpu"):
     wp.init()
     self.device = torch.device(device)
     self.wp_device = wp.device_from_torch(self.device)
-    self.seen = torch.zeros((num_worlds, *shape), dtype=torch.uint8, device=self.device)
+    self.seen = torch.zeros((num_envs, *shape), dtype=torch.uint8, device=self.device)
     self._seen_wp = wp.from_torch(self.seen, dtype=wp.uint8)
     self._angles = wp.array(np.asarray(beam_angles, dtype=np.float32), dtype=float, device=self.wp_device)
     self._mount = wp.vec3(*[float(v) for v in lidar_mount])

@@ -21,10 +21,11 @@ import subprocess
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
 import torch
+import tyro
 
 from aslam.bench import lagged_correlation
 from aslam.env import ActiveSlamEnv, EnvConfig
@@ -57,8 +58,9 @@ PAPER = {
 class EvalOptions:
   """Protocol settings shared by every agent and scene of one evaluation."""
 
-  runs: int = 2
-  """Runs per scene, all in parallel worlds."""
+  runs: int | None = None
+  """Runs per scene (episodes from as many spawn poses): one parallel env each, so this is the
+  evaluation's num_envs; None: 100 on CUDA, 2 on the CPU."""
   steps: int = 3000
   """Largest episode length (control steps of 0.1 s; the paper: 3000 = 5 minutes)."""
   seed: int = 0
@@ -157,11 +159,17 @@ def _slam_grid(raster: FreeSpaceRaster, res: float, margin: float) -> tuple[tupl
   return (int(h), int(w)), (float(ox), float(oy))
 
 
+def default_runs(device: str) -> int:
+  """Runs per scene when none are given: 100 on CUDA (the paper's protocol), 2 on the CPU."""
+  return 100 if str(device).startswith("cuda") else 2
+
+
 def eval_env_config(base: EnvConfig, scene: str, raster: FreeSpaceRaster, opts: EvalOptions, device: str) -> EnvConfig:
   """``base`` (an agent's environment: the checkpoint's for a policy, defaults for the baselines)
   with the evaluation's scene, worlds, seed, device, SLAM grid covering the scene, episode end
   rules, no auto-reset and the exact 'clip' action mapping (the runner feeds commands)."""
-  sim = dataclasses.replace(base.sim, scene=scene, num_worlds=opts.runs, seed=opts.seed, device=device, spawn_margin=opts.spawn_margin)
+  runs = opts.runs if opts.runs is not None else default_runs(device)
+  sim = dataclasses.replace(base.sim, scene=scene, num_envs=runs, seed=opts.seed, device=device, spawn_margin=opts.spawn_margin)
   size, origin = _slam_grid(raster, base.warp_slam.resolution, opts.slam_margin)
   slam = dataclasses.replace(base.warp_slam, grid_size=size, grid_origin=origin)
   action = ActionConfig(mode="clip", v_max=base.action.v_max, w_max=base.action.w_max)
@@ -194,7 +202,7 @@ def spawn_starts(env: ActiveSlamEnv, runs: int, seed: int) -> np.ndarray:
 
 def evaluate_scene(agent, scene: str, opts: EvalOptions, starts: np.ndarray | None = None, log=print) -> SceneResult:
   """Runs ``opts.runs`` episodes of ``agent`` in ``scene`` in parallel; ``starts`` (runs, 3) fixes the spawn poses."""
-  from aslam.sim import default_device
+  from aslam.warp_util import default_device
 
   device = opts.device or default_device()
   raster = scene_raster(scene, opts.raster)
@@ -439,29 +447,14 @@ def _slug(s: str) -> str:
   return re.sub(r"[^A-Za-z0-9_.-]+", "-", s).strip("-")
 
 
-_FRONTIER, _RASTER = FrontierConfig(), RasterConfig()
-
-
 def eval(
   agent: tuple[str, ...] = ("frontier",),
   scenes: str = "env2,env3,warehouse",
-  runs: int | None = None,
-  steps: int = 3000,
-  seed: int = 0,
   name: str | None = None,
   out_root: Path = Path("results"),
-  device: str | None = None,
   figures: bool = True,
-  slam: Literal["warp", "toy"] = "warp",
-  collision_range: float = 0.0,
-  spawn_clearance: float = 0.35,
-  spawn_margin: float = 0.05,
-  curve_every: int = 50,
-  max_lag: int = 100,
-  stochastic: bool = False,
-  frontier: FrontierConfig = _FRONTIER,
-  raster: RasterConfig = _RASTER,
   torch_threads: int | None = None,
+  options: Annotated[EvalOptions, tyro.conf.arg(name="")] = EvalOptions(),
 ) -> list[SceneResult]:
   """Evaluate agents on scenes; write results/<name>/table.md, metrics.csv, metrics.json and figures.
 
@@ -470,42 +463,26 @@ def eval(
       'latest'); several, space- or comma-separated.
     scenes: comma-separated scene names (env1, env2, env3, warehouse) or MJCF paths; a built-in scene
       that is not installed is skipped with a message.
-    runs: runs per scene, all in parallel worlds; default 100 on CUDA, 2 on the CPU.
-    steps: largest episode length in control steps of 0.1 s (the paper: 3000 = 5 minutes).
-    seed: spawn poses, sim noise and the random agent.
     name: results folder name under out_root; default: the agents' names joined by '-'.
     out_root: parent folder of the results.
-    device: torch/Warp device; default CUDA when present.
     figures: write the PNG figures.
-    slam: SLAM backend ('warp'; the frontier agent needs its map).
-    collision_range: also end a run when the smallest lidar reading is below this (m); 0: physical
-      contact only (the paper's collision metric).
-    spawn_clearance: spawn poses keep at least this lidar-to-obstacle distance (m).
-    spawn_margin: footprint-to-obstacle clearance of the sim's spawn candidates (m).
-    curve_every: steps between samples of the explored-% curve.
-    max_lag: largest lag (steps) searched for the correlation of the SLAM error with U.
-    stochastic: policy agents sample actions instead of taking the mean.
-    frontier: frontier explorer parameters.
-    raster: ground-truth free-space raster parameters.
     torch_threads: torch CPU threads; default 1 on the CPU (the tensors are small: a thread pool only
       adds overhead, badly so on shared cores), unchanged on CUDA.
+    options: the protocol (``EvalOptions``, flags without prefix: --runs, --steps, --seed, --device, --slam, ...).
   """
-  options = EvalOptions(
-    slam=slam, collision_range=collision_range, spawn_clearance=spawn_clearance, spawn_margin=spawn_margin, curve_every=curve_every,
-    max_lag=max_lag, stochastic=stochastic, frontier=frontier, raster=raster,
-  )  # fmt: skip
   import warp as wp
 
-  from aslam.sim import default_device
+  from aslam.warp_util import default_device
 
   wp.config.quiet = True
-  dev = device or default_device()
+  dev = options.device or default_device()
   if torch_threads is not None:
     torch.set_num_threads(torch_threads)
   elif not dev.startswith("cuda"):
     torch.set_num_threads(1)
-  n_runs = runs if runs is not None else (100 if dev.startswith("cuda") else 2)
-  opts = dataclasses.replace(options, runs=n_runs, steps=steps, seed=seed, device=dev)
+  n_runs = options.runs if options.runs is not None else default_runs(dev)
+  opts = dataclasses.replace(options, runs=n_runs, device=dev)
+  steps, seed = opts.steps, opts.seed
   specs = [s for a in agent for s in a.split(",") if s]
   scene_list = [s.strip() for s in scenes.split(",") if s.strip()]
   ok_scenes = []

@@ -3,7 +3,7 @@ env1 world (synthetic.py): repeated laps around env1's block chain, so loop clos
 coming as the history grows.
 
     python -m aslam.gtsam_backend.bench --laps 4            # one graph, in-process
-    python -m aslam.gtsam_backend.bench --laps 1 --envs 4   # also GtsamSlam with workers
+    python -m aslam.gtsam_backend.bench --laps 1 --num-envs 4   # also GtsamSlam with workers
 
 Timings are wall-clock of ``EnvGraph.step`` only (scans are ray-cast beforehand), and of
 ``GtsamSlam.step`` (all envs, inter-process transfer included) for the worker run.
@@ -142,7 +142,7 @@ def main(argv: list[str] | None = None) -> None:
   ap.add_argument("--laps", type=float, default=4.0)
   ap.add_argument("--seed", type=int, default=0)
   ap.add_argument("--bin", type=int, default=500)
-  ap.add_argument("--envs", type=int, default=0, help="also time GtsamSlam with this many envs (0: skip)")
+  ap.add_argument("--num-envs", type=int, default=0, help="also time GtsamSlam with this many envs (0: skip)")
   ap.add_argument("--workers", type=int, default=2)
   args = ap.parse_args(argv)
   t0 = time.time()
@@ -165,9 +165,9 @@ def main(argv: list[str] | None = None) -> None:
   for u in ro.odom:
     dr.append(se2.compose(dr[-1], u))
   print(f"odometry-only ATE {ate(np.array(dr[1:]), ro.poses[1:]):.3f} m\n")
-  if args.envs:
-    mean, p99 = bench_workers(ro, args.envs, args.workers, len(ro.scans))
-    print(f"GtsamSlam.step, {args.envs} envs on {args.workers} workers: mean {mean:.2f} ms, p99 {p99:.2f} ms per call")
+  if args.num_envs:
+    mean, p99 = bench_workers(ro, args.num_envs, args.workers, len(ro.scans))
+    print(f"GtsamSlam.step, {args.num_envs} envs on {args.workers} workers: mean {mean:.2f} ms, p99 {p99:.2f} ms per call")
 
 
 if __name__ == "__main__":

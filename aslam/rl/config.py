@@ -12,17 +12,20 @@ from __future__ import annotations
 import dataclasses
 import typing
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
+
+import tyro
 
 from aslam.env.config import EnvConfig
+from aslam.sim import SimConfig, default_device, default_num_envs
 
-__all__ = ["PolicyConfig", "PPOConfig", "TrainConfig", "resolve", "rsl_rl_cfg", "to_dict", "from_dict"]
+__all__ = ["PolicyConfig", "PPOConfig", "RunConfig", "TrainConfig", "train_config", "resolve", "rsl_rl_cfg", "to_dict", "from_dict"]
 
 
 @dataclass(frozen=True)
 class PolicyConfig:
-  rnn_type: Literal["gru", "lstm"] = "gru"
-  """Recurrent cell of actor and critic."""
+  rnn_type: Literal["gru"] = "gru"
+  """Recurrent cell of actor and critic (GRU only: the exported actor carries one hidden state)."""
   rnn_hidden_dim: int = 256
   """Hidden size of the recurrent layer(s)."""
   rnn_num_layers: int = 1
@@ -70,17 +73,9 @@ class PPOConfig:
 
 
 @dataclass(frozen=True)
-class TrainConfig:
-  scene: str = "env1"
-  """Scene: a built-in name (env1, env2, env3, warehouse) or a path to an MJCF file (sets env.sim.scene)."""
-  num_envs: int | None = None
-  """Parallel robots (sets env.sim.num_worlds); None: 4096 on CUDA, 4 on CPU."""
-  variant: Literal["uncertainty", "exploratory"] = "uncertainty"
-  """'uncertainty' (U in observation and reward) or 'exploratory' (sets env.variant)."""
-  seed: int = 0
-  """Seeds the policy initialization, the sim (spawns, sensor noise) and the toy SLAM."""
-  device: str | None = None
-  """'cpu', 'cuda:0', ...; None picks CUDA when present (sets env.sim.device)."""
+class RunConfig:
+  """How long a training (or fine-tune) invocation runs and where it writes (its CLI flags carry no prefix)."""
+
   iterations: int = 500
   """PPO iterations to run in this invocation (a resumed run adds them to the checkpoint's count)."""
   steps_per_env: int = 512
@@ -97,57 +92,115 @@ class TrainConfig:
   log_root: str = "runs"
   """Folder holding one sub-folder per run."""
   run_name: str = ""
-  """Run folder name; empty: <date>_<time>_<scene>_<variant>."""
+  """Run folder name; empty: <date>_<time>_<scene>_<variant> (fine-tune: <date>_<time>_finetune_<external>)."""
+  init_at_random_ep_len: bool = True
+  """Start the first episodes at random lengths so that time-outs do not all fall on one step."""
+
+  def __post_init__(self) -> None:
+    if self.iterations < 1 or self.steps_per_env < 1 or self.save_interval < 1:
+      raise ValueError(f"iterations, steps_per_env and save_interval must be >= 1, got {self.iterations}, {self.steps_per_env}, {self.save_interval}")
+    if not self.time_limit_min >= 0:
+      raise ValueError(f"time_limit_min must be >= 0 (0: no limit), got {self.time_limit_min}")
+    if not self.stop_at >= 0:
+      raise ValueError(f"stop_at must be a Unix time >= 0 (0: none), got {self.stop_at}")
+
+
+def _train_env() -> EnvConfig:
+  return EnvConfig(sim=SimConfig(num_envs=None))
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+  """One training run. Every setting is stored once: the scene, the number of envs, the seed, the
+  device and the variant live in ``env`` (flags --scene, --num-envs, --seed, --device, --variant);
+  ``resolve`` only fills the automatic choices (device None, num_envs None) and the rank offset of
+  the seed under torchrun."""
+
+  run: Annotated[RunConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=RunConfig)
+  """Length and output of this invocation (flags without prefix: --iterations, --log-root, ...)."""
   resume: str | None = None
   """Continue from a checkpoint: a model_<it>.pt path, a run folder (its newest checkpoint), or 'latest'
   (the newest checkpoint under log_root). The run continues in the checkpoint's folder."""
-  init_at_random_ep_len: bool = True
-  """Start the first episodes at random lengths so that time-outs do not all fall on one step."""
   bench: int = 0
   """If > 0: no training; run this many iterations and print env-steps/s per stage."""
   distributed: bool = False
   """Multi-GPU training under torchrun (aslam.rl.distributed): one rank per GPU, each with its own
   num_envs worlds, seeds offset by 1000 * rank; rank 0 logs and checkpoints."""
-  env: EnvConfig = field(default_factory=EnvConfig)
-  """Environment (scene, num_worlds, seed, device and variant come from the fields above)."""
+  env: EnvConfig = field(default_factory=_train_env)
+  """Environment; env.sim.num_envs None: 4096 on CUDA, 4 on CPU (aslam.sim.default_num_envs). The seed
+  env.sim.seed also seeds the policy initialization and (plus env.toy_slam.seed) the toy SLAM."""
   policy: PolicyConfig = field(default_factory=PolicyConfig)
   """Actor-critic architecture."""
   ppo: PPOConfig = field(default_factory=PPOConfig)
   """PPO hyper-parameters."""
 
+  @property
+  def scene(self) -> str:
+    return self.env.sim.scene
+
+  @property
+  def num_envs(self) -> int | None:
+    return self.env.sim.num_envs
+
+  @property
+  def seed(self) -> int:
+    return self.env.sim.seed
+
+  @property
+  def device(self) -> str | None:
+    return self.env.sim.device
+
+  @property
+  def variant(self) -> str:
+    return self.env.variant
+
+
+def train_config(
+  scene: str = "env1",
+  num_envs: int | None = None,
+  seed: int = 0,
+  device: str | None = None,
+  variant: Literal["uncertainty", "exploratory"] = "uncertainty",
+  slam: Literal["warp", "toy"] = "warp",
+  **fields: Any,
+) -> TrainConfig:
+  """A TrainConfig from the common settings; ``fields`` are RunConfig fields (iterations, ...) or
+  TrainConfig fields (resume, policy, ppo, ...)."""
+  run_names = {f.name for f in dataclasses.fields(RunConfig)}
+  run = RunConfig(**{k: v for k, v in fields.items() if k in run_names})
+  rest = {k: v for k, v in fields.items() if k not in run_names}
+  env = rest.pop("env", EnvConfig())
+  sim = dataclasses.replace(env.sim, scene=scene, num_envs=num_envs, seed=seed, device=device)
+  return TrainConfig(run=run, env=dataclasses.replace(env, sim=sim, variant=variant, slam=slam), **rest)
+
 
 def resolve(cfg: TrainConfig, device: str | None = None) -> TrainConfig:
-  """Fills the automatic choices (device, num_envs) and copies the top-level fields into ``env``."""
+  """Fills the automatic choices: the device (``device``, else env.sim.device, else CUDA when
+  present), num_envs (None: 4096 on CUDA, 4 on CPU) and, under torchrun, the rank's seed offset."""
+  sim = cfg.env.sim
   if device is None:
-    device = cfg.device
-  seed = cfg.seed
+    device = sim.device
+  seed = sim.seed
   if cfg.distributed:
     from aslam.rl.distributed import SEED_STRIDE, dist_info, rank_device
 
     info = dist_info()
     device = rank_device(info, device)
-    seed = cfg.seed + SEED_STRIDE * info.rank
+    seed = sim.seed + SEED_STRIDE * info.rank
   if device is None:
-    from aslam.sim import default_device
-
     device = default_device()
-  num_envs = cfg.num_envs if cfg.num_envs is not None else (4096 if str(device).startswith("cuda") else 4)
+  num_envs = sim.num_envs if sim.num_envs is not None else default_num_envs(device)
   if num_envs < 1:
     raise ValueError(f"num_envs must be >= 1, got {num_envs}")
-  if not cfg.time_limit_min >= 0:
-    raise ValueError(f"time_limit_min must be >= 0 (0: no limit), got {cfg.time_limit_min}")
-  if not cfg.stop_at >= 0:
-    raise ValueError(f"stop_at must be a Unix time >= 0 (0: none), got {cfg.stop_at}")
-  sim = dataclasses.replace(cfg.env.sim, scene=cfg.scene, num_worlds=num_envs, seed=seed, device=device)
-  toy = dataclasses.replace(cfg.env.toy_slam, seed=seed)
-  env = dataclasses.replace(cfg.env, sim=sim, toy_slam=toy, variant=cfg.variant)
-  return dataclasses.replace(cfg, device=device, num_envs=num_envs, env=env)
+  sim = dataclasses.replace(sim, num_envs=num_envs, seed=seed, device=device)
+  return dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, sim=sim))
 
 
 def rsl_rl_cfg(cfg: TrainConfig, privileged: bool) -> dict[str, Any]:
   """The rsl-rl 5.x ``train_cfg`` dict for a resolved ``cfg``."""
   p, o = cfg.policy, cfg.ppo
   n = cfg.num_envs or 1
+  run = cfg.run
   mini_batches = min(o.num_mini_batches, n)
   common = {
     "hidden_dims": list(p.hidden_dims),
@@ -164,12 +217,12 @@ def rsl_rl_cfg(cfg: TrainConfig, privileged: bool) -> dict[str, Any]:
   }
   critic = {"class_name": rnn_class, **common, **rnn} if p.critic_recurrent else {"class_name": "MLPModel", **common}
   return {
-    "num_steps_per_env": cfg.steps_per_env,
-    "save_interval": cfg.save_interval,
+    "num_steps_per_env": run.steps_per_env,
+    "save_interval": run.save_interval,
     "obs_groups": {"actor": ["policy"], "critic": ["policy", "privileged"] if privileged else ["policy"]},
     "check_for_nan": True,
     "logger": "tensorboard",
-    "run_name": cfg.run_name,
+    "run_name": run.run_name,
     "algorithm": {
       "class_name": "PPO",
       "learning_rate": o.learning_rate,
@@ -196,8 +249,36 @@ def to_dict(obj: Any) -> Any:
   return dataclasses.asdict(obj)
 
 
+_RUN_KEYS = tuple(f.name for f in dataclasses.fields(RunConfig))
+_LEGACY_TOP = ("scene", "num_envs", "variant", "seed", "device")
+
+
+def upgrade_legacy(cls: type, data: dict[str, Any]) -> dict[str, Any]:
+  """Maps a config dict written before the one-name-per-setting layout onto today's fields:
+  SimConfig ``num_worlds`` -> ``num_envs``; TrainConfig's top-level scene / num_envs / variant / seed /
+  device (copies of the resolved env.sim / env values) dropped and its run fields moved into ``run``;
+  the toy SLAM's seed, then a copy of the run seed, becomes today's offset 0."""
+  data = dict(data)
+  if cls is SimConfig and "num_worlds" in data:
+    data.setdefault("num_envs", data.pop("num_worlds"))
+  if cls is TrainConfig and any(k in data for k in _LEGACY_TOP + _RUN_KEYS):
+    for k in _LEGACY_TOP:
+      data.pop(k, None)
+    run = dict(data.get("run") or {})
+    for k in _RUN_KEYS:
+      if k in data:
+        run[k] = data.pop(k)
+    data["run"] = run
+    env = data.get("env")
+    if isinstance(env, dict) and isinstance(env.get("toy_slam"), dict):
+      data["env"] = {**env, "toy_slam": {**env["toy_slam"], "seed": 0}}
+  return data
+
+
 def from_dict(cls: type, data: dict[str, Any]) -> Any:
-  """Rebuilds a (nested, frozen) dataclass from ``to_dict`` output; lists become tuples, unknown keys are refused."""
+  """Rebuilds a (nested, frozen) dataclass from ``to_dict`` output (or an older layout, see
+  ``upgrade_legacy``); lists become tuples, unknown keys are refused."""
+  data = upgrade_legacy(cls, data)
   hints = typing.get_type_hints(cls)
   names = {f.name for f in dataclasses.fields(cls)}
   unknown = set(data) - names

@@ -169,13 +169,13 @@ def play(
     video_size: (width, height) of the video.
     stochastic: sample actions instead of taking the mean.
   """
-  from aslam.sim import default_device
+  from aslam.warp_util import default_device
 
   path = find_checkpoint(str(checkpoint))
   dev = device or default_device()
   actor, cfg, _ = load_policy(path, device=dev)
   env_cfg = cfg.env
-  sim_cfg = dataclasses.replace(env_cfg.sim, scene=scene or env_cfg.sim.scene, num_worlds=num_envs, seed=seed, device=dev)
+  sim_cfg = dataclasses.replace(env_cfg.sim, scene=scene or env_cfg.sim.scene, num_envs=num_envs, seed=seed, device=dev)
   env_cfg = dataclasses.replace(env_cfg, sim=sim_cfg, slam=slam or env_cfg.slam, episode_length=steps, auto_reset=False)
   env = ActiveSlamEnv(env_cfg)
   scene_name = Path(sim_cfg.scene).stem

@@ -20,7 +20,7 @@ import tyro
 
 from aslam.env import ActiveSlamEnv
 from aslam.rl.checkpoint import load_checkpoint
-from aslam.rl.config import TrainConfig, resolve, rsl_rl_cfg, to_dict
+from aslam.rl.config import TrainConfig, from_dict, resolve, rsl_rl_cfg, to_dict
 from aslam.rl.runner import AslamRunner, find_checkpoint
 
 __all__ = ["train", "build", "benchmark_throughput", "format_benchmark", "checkpoint_infos"]
@@ -36,7 +36,7 @@ def checkpoint_infos(cfg: TrainConfig, env: ActiveSlamEnv) -> dict[str, Any]:
 
 def build(cfg: TrainConfig, log_dir: str | Path | None = None, progress=print) -> tuple[ActiveSlamEnv, AslamRunner]:
   """Env and runner for a resolved ``cfg`` (``aslam.rl.config.resolve``)."""
-  torch.manual_seed(cfg.seed)
+  torch.manual_seed(cfg.seed)  # env.sim.seed
   env = ActiveSlamEnv(cfg.env)
   ppo_cfg = rsl_rl_cfg(cfg, privileged=env.privileged_dim > 0)
   if ppo_cfg["algorithm"]["num_mini_batches"] < cfg.ppo.num_mini_batches:
@@ -52,13 +52,12 @@ def _check_compatible(ckpt: Path, cfg: TrainConfig) -> None:
   saved = infos.get("config")
   if not saved:
     return
-  mine = to_dict(cfg)
-  for key in ("variant",):
-    if saved.get(key) != mine.get(key):
-      raise ValueError(f"{ckpt} was trained with {key}={saved.get(key)!r}, this run has {mine.get(key)!r}: pass --{key} {saved.get(key)}")
-  if saved.get("policy") != mine.get("policy") or saved["env"].get("privileged_critic") != mine["env"].get("privileged_critic"):
+  old = from_dict(TrainConfig, saved)
+  if old.variant != cfg.variant:
+    raise ValueError(f"{ckpt} was trained with variant={old.variant!r}, this run has {cfg.variant!r}: pass --variant {old.variant}")
+  if old.policy != cfg.policy or old.env.privileged_critic != cfg.env.privileged_critic:
     raise ValueError(
-      f"{ckpt} has another policy architecture (policy: {saved.get('policy')}, privileged_critic: {saved['env'].get('privileged_critic')}); pass the same settings"
+      f"{ckpt} has another policy architecture (policy: {old.policy}, privileged_critic: {old.env.privileged_critic}); pass the same settings"
     )
 
 
@@ -70,7 +69,7 @@ def _write_json(path: Path, data: dict) -> None:
 
 def train(cfg: Annotated[TrainConfig, tyro.conf.arg(name="")]) -> Path | None:
   """Train an Active-SLAM policy (PPO + GRU, rsl-rl). Returns the run folder (None with --bench)."""
-  ckpt = find_checkpoint(cfg.resume, cfg.log_root) if cfg.resume else None  # fails before anything is written
+  ckpt = find_checkpoint(cfg.resume, cfg.run.log_root) if cfg.resume else None  # fails before anything is written
   cfg = resolve(cfg)
   if cfg.bench > 0:
     print(format_benchmark(benchmark_throughput(cfg, iterations=cfg.bench)))
@@ -79,8 +78,8 @@ def train(cfg: Annotated[TrainConfig, tyro.conf.arg(name="")]) -> Path | None:
     _check_compatible(ckpt, cfg)
     run_dir = ckpt.parent
   else:
-    name = cfg.run_name or f"{datetime.datetime.now():%Y-%m-%d_%H-%M-%S}_{Path(cfg.scene).stem}_{cfg.variant}"
-    run_dir = Path(cfg.log_root) / name
+    name = cfg.run.run_name or f"{datetime.datetime.now():%Y-%m-%d_%H-%M-%S}_{Path(cfg.scene).stem}_{cfg.variant}"
+    run_dir = Path(cfg.run.log_root) / name
     if run_dir.exists() and any(run_dir.glob("model_*.pt")):
       raise FileExistsError(f"run folder {run_dir} already holds checkpoints: pick another --run-name or --resume {run_dir}")
   main_rank = int(os.environ.get("RANK", "0")) == 0 or not cfg.distributed
@@ -97,11 +96,12 @@ def train(cfg: Annotated[TrainConfig, tyro.conf.arg(name="")]) -> Path | None:
     _write_json(run_dir / "config.json", {**to_dict(cfg), "resumed_from": str(ckpt) if ckpt else None, "world_size": runner.gpu_world_size})
     ranks = f" x {runner.gpu_world_size} ranks" if runner.is_distributed else ""
     print(f"run folder {run_dir} | {env.num_envs} envs{ranks} on {env.device} | scene {cfg.scene} | variant {cfg.variant} | slam {cfg.env.slam}")
-  limit = 60.0 * cfg.time_limit_min if cfg.time_limit_min > 0 else None
-  if cfg.stop_at > 0:
-    left = cfg.stop_at - time.time()
+  run = cfg.run
+  limit = 60.0 * run.time_limit_min if run.time_limit_min > 0 else None
+  if run.stop_at > 0:
+    left = run.stop_at - time.time()
     limit = left if limit is None else min(limit, left)
-  runner.learn(cfg.iterations, init_at_random_ep_len=cfg.init_at_random_ep_len and ckpt is None, time_limit_s=limit)
+  runner.learn(run.iterations, init_at_random_ep_len=run.init_at_random_ep_len and ckpt is None, time_limit_s=limit)
   return run_dir
 
 
@@ -118,7 +118,7 @@ def benchmark_throughput(cfg: TrainConfig, iterations: int = 3, warmup: int = 1,
   """
   cfg = resolve(cfg)
   env, runner = build(cfg, log_dir=None, progress=lambda s: None)
-  n, t = env.num_envs, cfg.steps_per_env
+  n, t = env.num_envs, cfg.run.steps_per_env
   runner.learn(warmup)
   dev = env.device
   if dev.type == "cuda":

@@ -10,47 +10,44 @@ is written in place (the data pointers never change).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Annotated
 
 import mujoco_warp as mjw
 import numpy as np
 import torch
+import tyro
 import warp as wp
 
 from aslam.lidar import Lidar, LidarConfig
 from aslam.scenes.registry import compose_scene
 from aslam.sim import kernels as K
 from aslam.sim.spawn import spawn_candidates
-from aslam.warp_util import GraphRunner, torch_device
+from aslam.warp_util import GraphRunner, default_device, default_num_envs, torch_device
 
-__all__ = ["SimConfig", "BatchSim", "SimOverflowError", "default_device"]
+__all__ = ["SimConfig", "BatchSim", "SimOverflowError"]
 
 
 class SimOverflowError(RuntimeError):
   """A contact or constraint buffer overflowed: contacts would have been dropped."""
 
 
-def default_device() -> str:
-  """``cuda:0`` when Warp sees a CUDA device, else ``cpu``."""
-  wp.init()
-  return "cuda:0" if wp.is_cuda_available() else "cpu"
-
-
 @dataclass(frozen=True)
 class SimConfig:
-  scene: str = "env1"
+  # the four settings every command shares: one flag each, without prefix (--scene, --num-envs, ...)
+  scene: Annotated[str, tyro.conf.arg(prefix_name=False)] = "env1"
   """Built-in scene name (env1, env2, env3, warehouse) or a path to an MJCF scene file."""
-  num_worlds: int = 4
-  """Number of parallel worlds N."""
-  device: str | None = None
+  num_envs: Annotated[int | None, tyro.conf.arg(prefix_name=False)] = 4
+  """Number of parallel envs (worlds) N; None: 4096 on CUDA, 4 on CPU."""
+  device: Annotated[str | None, tyro.conf.arg(prefix_name=False)] = None
   """Warp/torch device ('cpu', 'cuda:0'); None picks CUDA when present."""
-  seed: int = 0
+  seed: Annotated[int, tyro.conf.arg(prefix_name=False)] = 0
   """Seeds spawn sampling, lidar noise and odometry noise."""
   control_dt: float = 0.1
   """Control period (s)."""
   substeps: int = 2
   """Physics steps per control step (timestep = control_dt / substeps). 2 (0.05 s) tracks (v, w) as
-  well as 5 (docs/robot.md) at 2.1x the speed; 5 halves the wall penetration of a 0.4 m/s crash
-  (0.7 vs 1.9 cm) for contact studies (docs/benchmarks.md)."""
+  well as 5 (docs/robot.md) at a fraction of the cost; 5 cuts the wall penetration of a crash, for
+  contact studies (figures in docs/benchmarks.md)."""
   wheel_radius: float = 0.033
   wheel_separation: float = 0.160
   max_wheel_speed: float = 15.0
@@ -92,8 +89,8 @@ class BatchSim(GraphRunner):
   """
 
   def __init__(self, cfg: SimConfig):
-    if cfg.num_worlds < 1:
-      raise ValueError(f"num_worlds must be >= 1, got {cfg.num_worlds}")
+    if cfg.num_envs is not None and cfg.num_envs < 1:
+      raise ValueError(f"num_envs must be >= 1, got {cfg.num_envs}")
     if cfg.substeps < 1 or cfg.control_dt <= 0:
       raise ValueError(f"need substeps >= 1 and control_dt > 0, got {cfg.substeps}, {cfg.control_dt}")
     if cfg.broadphase not in ("nxn", "sap_tile", "sap_segmented"):
@@ -103,7 +100,7 @@ class BatchSim(GraphRunner):
     self.device = cfg.device or default_device()
     self.wp_device = wp.get_device(self.device)
     self.torch_device = torch_device(self.device)
-    self.nworld = n = cfg.num_worlds
+    self.num_envs = n = cfg.num_envs if cfg.num_envs is not None else default_num_envs(self.device)
     self.mjm, self.robot = compose_scene(
       cfg.scene, timestep=cfg.control_dt / cfg.substeps, solver_iterations=cfg.solver_iterations, ls_iterations=cfg.ls_iterations
     )
@@ -134,7 +131,7 @@ class BatchSim(GraphRunner):
   # --- set-up ------------------------------------------------------------------------------
 
   def _alloc(self) -> None:
-    n, dev = self.nworld, self.device
+    n, dev = self.num_envs, self.device
     self.qadr = wp.vec3i(*self.robot.qpos_adr)
     self.dadr = wp.vec3i(*self.robot.dof_adr)
     self.act = wp.vec3i(*self.robot.act_ids)
@@ -189,7 +186,7 @@ class BatchSim(GraphRunner):
 
   def _step_physics(self) -> None:
     """Command kernel, the physics substeps with contact checks, and the state read-out."""
-    cfg, m, d, n = self.cfg, self.m, self.d, self.nworld
+    cfg, m, d, n = self.cfg, self.m, self.d, self.num_envs
     wp.launch(
       K.command_kernel,
       dim=n,
@@ -214,13 +211,13 @@ class BatchSim(GraphRunner):
       inputs=[d.naconmax, self._robot_geom, d.nacon, d.contact.geom, d.contact.worldid, d.contact.dist],
       outputs=[self._collided, self._depth],
     )
-    wp.launch(K.overflow_kernel, dim=self.nworld, inputs=[d.naconmax, d.njmax, d.nacon, d.nefc], outputs=[self._overflow])
+    wp.launch(K.overflow_kernel, dim=self.num_envs, inputs=[d.naconmax, d.njmax, d.nacon, d.nefc], outputs=[self._overflow])
 
   def _readout(self) -> None:
     cfg = self.cfg
     wp.launch(
       K.readout_kernel,
-      dim=self.nworld,
+      dim=self.num_envs,
       inputs=[self.qadr, self.dadr, cfg.seed, wp.vec4(*cfg.odom_noise), wp.vec2(*cfg.imu_noise), self.d.qpos, self.d.qvel, self._prev],
       outputs=[self._counter, self._pose, self._odom_gt, self._odom, self._imu, self._prev],
     )
@@ -229,7 +226,7 @@ class BatchSim(GraphRunner):
     d = self.d
     wp.launch(
       K.reset_kernel,
-      dim=self.nworld,
+      dim=self.num_envs,
       inputs=[self.qadr, self.dadr, self._reset_mask, self._reset_pose],
       outputs=[
         d.qpos,
@@ -256,12 +253,12 @@ class BatchSim(GraphRunner):
     an (N, 2) tensor of [v, w]. Non-finite commands are replaced by a stop."""
     if w is None:
       cmd = torch.as_tensor(v, device=self.torch_device)
-      if cmd.shape != (self.nworld, 2):
-        raise ValueError(f"step(action) needs shape ({self.nworld}, 2), got {tuple(cmd.shape)}")
+      if cmd.shape != (self.num_envs, 2):
+        raise ValueError(f"step(action) needs shape ({self.num_envs}, 2), got {tuple(cmd.shape)}")
       self._cmd_t.copy_(cmd)
     else:
-      self._cmd_t[:, 0].copy_(torch.as_tensor(v, dtype=torch.float32, device=self.torch_device).expand(self.nworld))
-      self._cmd_t[:, 1].copy_(torch.as_tensor(w, dtype=torch.float32, device=self.torch_device).expand(self.nworld))
+      self._cmd_t[:, 0].copy_(torch.as_tensor(v, dtype=torch.float32, device=self.torch_device).expand(self.num_envs))
+      self._cmd_t[:, 1].copy_(torch.as_tensor(w, dtype=torch.float32, device=self.torch_device).expand(self.num_envs))
     self._run(self._step_graph, self._step_impl)
     self._steps_since_check += 1
     if self._steps_since_check >= self.cfg.overflow_check_every:
@@ -275,7 +272,7 @@ class BatchSim(GraphRunner):
   def reset(self, env_ids: torch.Tensor | None = None, poses: torch.Tensor | None = None) -> None:
     """Resets the worlds ``env_ids`` (all when None) to ``poses`` (k, 3) or to spawn samples."""
     if env_ids is None:
-      env_ids = torch.arange(self.nworld, device=self.torch_device)
+      env_ids = torch.arange(self.num_envs, device=self.torch_device)
     env_ids = torch.as_tensor(env_ids, device=self.torch_device).long().reshape(-1)
     if poses is None:
       poses = self.sample_spawn(len(env_ids))

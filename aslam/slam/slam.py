@@ -260,7 +260,7 @@ class WarpSlam(GraphRunner):
     if cfg.coarse_lookup not in ("bilinear", "nearest"):
       raise ValueError(f"SLAM coarse_lookup must be 'bilinear' or 'nearest', got {cfg.coarse_lookup!r}")
     wp.init()
-    from aslam.sim import default_device
+    from aslam.warp_util import default_device
 
     self.cfg = cfg
     self.num_envs = n = num_envs

@@ -36,7 +36,8 @@ class ToySlamConfig:
   growth: float = 0.0
   """The sd grows linearly with steps since reset: sd_t = sd * (1 + growth * t); 0 keeps it fixed."""
   seed: int = 0
-  """Seed of the noise stream."""
+  """Offset of the noise stream's seed: a backend built for a sim (the env's) is seeded with the sim's
+  seed plus this."""
 
 
 def se2_exp(xi: torch.Tensor) -> torch.Tensor:

@@ -110,17 +110,17 @@ def compare_backends(
   return summarize(ro, list(backends))
 
 
-def main(steps: int = 600, envs: int = 4, seed: int = 0, gtsam_workers: int = 0) -> None:
+def main(steps: int = 600, num_envs: int = 4, seed: int = 0, gtsam_workers: int = 0) -> None:
   """Prints the ATE and cost tables of GtsamSlam and the Warp SLAM on one env1 rollout (CPU).
 
   Args:
     steps: control steps of the wander policy.
-    envs: BatchSim worlds.
+    num_envs: parallel envs (BatchSim worlds).
     seed: BatchSim seed.
     gtsam_workers: GtsamSlam worker processes (0: in-process, the timing of the graph work only).
   """
   t0 = time.perf_counter()
-  s = compare_backends(steps, envs, seed, gtsam_workers=gtsam_workers)
+  s = compare_backends(steps, num_envs, seed, gtsam_workers=gtsam_workers)
   print(
     f"\n{s['scene']}, {s['num_envs']} envs x {s['steps']} steps (wander policy, seed {s['seed']}, odometry noise {tuple(s['odom_noise'])}), "
     f"mean path {s['path_length_m']:.1f} m, {s['collided_envs']} envs collided; date {time.strftime('%Y-%m-%d')}, {time.perf_counter() - t0:.0f} s\n"

@@ -147,7 +147,7 @@ def validate(
   out: Path = Path("results/validate"),
   random_windows: int = 250,
   steps: int = 600,
-  envs: int = 4,
+  num_envs: int = 4,
   seed: int = 0,
   record_every: int = 25,
   with_gtsam_slam: bool = True,
@@ -159,7 +159,7 @@ def validate(
     out: output directory.
     random_windows: random windows per mode (anchor, marginalize).
     steps: control steps of the env1 rollout (wander policy).
-    envs: BatchSim worlds of the rollout (CPU).
+    num_envs: parallel envs (BatchSim worlds) of the rollout (CPU).
     seed: seed of the random windows and of the rollout.
     record_every: record every env's window every this many steps (the env1 window checks).
     with_gtsam_slam: also run GtsamSlam (in-process) on the rollout for the ATE comparison.
@@ -202,7 +202,12 @@ def validate(
   from aslam.validate.rollout import run_rollout
 
   ro = run_rollout(
-    backends, steps=steps, num_envs=envs, seed=seed, record_every={ANCHOR: record_every, MARG: record_every, CONV: 1, CALIB_CONV: 1}, progress=True
+    backends,
+    steps=steps,
+    num_envs=num_envs,
+    seed=seed,
+    record_every={ANCHOR: record_every, MARG: record_every, CONV: 1, CALIB_CONV: 1},
+    progress=True,
   )
   print(f"  rollout done ({time.perf_counter() - t0:.0f} s)", flush=True)
 
@@ -220,8 +225,8 @@ def validate(
   newton = 0.0
   for group, trace_name in _GROUPS.items():
     tr = ro.traces[trace_name]
-    wins = [[tr.windows[k][e] for k in range(steps + 1)] for e in range(envs)]
-    seqs = [FL.sequence_from_windows(wins[e], tr.covs[:, e], L) for e in range(envs)]
+    wins = [[tr.windows[k][e] for k in range(steps + 1)] for e in range(num_envs)]
+    seqs = [FL.sequence_from_windows(wins[e], tr.covs[:, e], L) for e in range(num_envs)]
     newton = max(newton, max(float(q.warp_newton_step.max()) for q in seqs))
     fl_sum[group] = {}
     main_traces = []
@@ -275,7 +280,7 @@ def validate(
       k: {"min": float(v.min()), "median": float(np.median(v)), "max": float(v.max()), "fail_fraction": float((v > S.COV_TOL).mean())}
       for k, v in wrong_env1.items()
     },
-    "fixed_lag": {"window": L, "lag": L - 0.5, "steps": steps, "envs": envs, "warp_max_newton_step": newton, "groups": fl_sum},
+    "fixed_lag": {"window": L, "lag": L - 0.5, "steps": steps, "envs": num_envs, "warp_max_newton_step": newton, "groups": fl_sum},
     "nees_mean": {k: float(v.mean()) for k, v in nees_tr.items()},
     "nees_median": {k: float(np.median(v)) for k, v in nees_tr.items()},
     "compare": summ,

@@ -74,7 +74,7 @@ def run_rollout(
   Args:
     backends: name -> ``SlamConfig`` (a ``WarpSlam``) or ``GtsamSlamConfig`` (a ``GtsamSlam``).
     steps: control steps T.
-    num_envs: worlds N (BatchSim on the CPU costs ~20-30 ms per world and step).
+    num_envs: parallel envs N (on the CPU each costs tens of ms per step: keep N small).
     seed: BatchSim seed (spawn poses, lidar and odometry noise).
     scene: BatchSim scene.
     record_every: name -> k: export every env's window at steps 0, k, 2k, ... (1: every step).
@@ -88,7 +88,7 @@ def run_rollout(
 
   record_every = record_every or {}
   kw = {} if odom_noise is None else {"odom_noise": tuple(odom_noise)}
-  sim = BatchSim(SimConfig(scene=scene, num_worlds=num_envs, device="cpu", seed=seed, spawn_margin=0.3, **kw))
+  sim = BatchSim(SimConfig(scene=scene, num_envs=num_envs, device="cpu", seed=seed, spawn_margin=0.3, **kw))
   n = num_envs
   objs: dict[str, object] = {}
   for name, cfg in backends.items():

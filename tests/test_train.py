@@ -130,3 +130,91 @@ def test_shipped_policy_with_the_old_config_layout_loads():
   assert (cfg.run.iterations, cfg.run.steps_per_env, cfg.run.run_name) == (200, 128, "env1") and cfg.env.toy_slam.seed == 0
   with pytest.raises(ValueError, match="unknown fields"):
     from_dict(TrainConfig, {**to_dict(cfg), "bogus": 1})
+
+
+def _adam_step(ck: dict) -> float:
+  return float(next(iter(ck["optimizer_state_dict"]["state"].values()))["step"])
+
+
+def test_resume_continues_iteration_optimizer_and_schedule(tmp_path: Path):
+  """2 iterations + resume for 2 against 4 uninterrupted (issue 14).
+
+  What continues exactly: the iteration count, the optimizer (Adam's moments and step count) and the
+  learning-rate schedule (rsl-rl's KL-adaptive schedule restarts from the checkpoint's rate). What does
+  not: a resumed run starts new episodes (sim, SLAM, hidden states) and a new random stream, so from
+  the first resumed iteration on its rollouts, and hence its weights, differ from the uninterrupted run's.
+  """
+  root = tmp_path / "runs"
+  # desired_kl tiny: the adaptive schedule divides the rate by 1.5 at every update, so a restarted
+  # schedule (back at 3e-4) is told apart from a continued one
+  ppo = PPOConfig(num_mini_batches=2, num_learning_epochs=1, schedule="adaptive", desired_kl=1e-9)
+  base = train_config(num_envs=4, device="cpu", slam="toy", steps_per_env=8, save_interval=1, log_root=str(root), ppo=ppo)
+  run = lambda **kw: dataclasses.replace(base.run, **kw)
+  train(dataclasses.replace(base, run=run(run_name="straight", iterations=4)))
+  train(dataclasses.replace(base, run=run(run_name="resumed", iterations=2)))
+  train(dataclasses.replace(base, resume=str(root / "resumed" / "model_2.pt"), run=run(iterations=2)))
+  a = {k: load_checkpoint(root / "straight" / f"model_{k}.pt") for k in (1, 2, 3, 4)}
+  b = {k: load_checkpoint(root / "resumed" / f"model_{k}.pt") for k in (2, 3, 4)}
+  # same seed, same first two iterations: bit-identical weights and optimizer before the interruption
+  for key, w in a[2]["actor_state_dict"].items():
+    assert torch.equal(w, b[2]["actor_state_dict"][key]), key
+  assert [b[k]["iter"] for k in (2, 3, 4)] == [2, 3, 4]
+  # Adam continues: 2 mini-batches x 1 epoch per iteration -> step 8 after 4 iterations, as uninterrupted
+  assert _adam_step(b[4]) == _adam_step(a[4]) == 8.0
+  # the schedule continues from the checkpoint's rate: a restart would give the rate after one
+  # iteration (a[1]) at iteration 3
+  lr = lambda ck: ck["optimizer_state_dict"]["param_groups"][0]["lr"]
+  assert lr(a[1]) < 3e-4 and lr(a[3]) < lr(a[2]) < lr(a[1])
+  assert lr(b[2]) == lr(a[2]) and lr(b[3]) == pytest.approx(lr(a[3])) and lr(b[4]) == pytest.approx(lr(a[4]))
+  # the resumed iterations log after the checkpoint's step in the same run folder
+  cfg = json.loads((root / "resumed" / "config.json").read_text())
+  assert cfg["resumed_from"].endswith("model_2.pt")
+
+
+def test_sigterm_stops_after_the_iteration_with_a_checkpoint(tmp_path: Path):
+  """A preempted machine's SIGTERM: the run ends with status 0 and a checkpoint of the last iteration."""
+  import os
+  import signal
+  import subprocess
+  import sys
+  import time
+
+  root = tmp_path / "runs"
+  cmd = [
+    sys.executable,
+    "-m",
+    "aslam",
+    "train",
+    *SMALL,
+    "--iterations",
+    "10000",
+    "--save-interval",
+    "10000",
+    "--log-root",
+    str(root),
+    "--run-name",
+    "s",
+  ]
+  env = {**os.environ, "PYTHONUNBUFFERED": "1", "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+  proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+  lines: list[str] = []
+  try:
+    deadline = time.monotonic() + 240
+    for line in proc.stdout:  # type: ignore[union-attr]
+      lines.append(line)
+      if line.startswith("[1/10000]"):
+        proc.send_signal(signal.SIGTERM)
+        break
+      assert time.monotonic() < deadline, "no first iteration within 240 s:\n" + "".join(lines)
+    out, _ = proc.communicate(timeout=120)
+    lines.append(out)
+  finally:
+    if proc.poll() is None:
+      proc.kill()
+      proc.wait()
+  text = "".join(lines)
+  assert proc.returncode == 0, text
+  assert "signal SIGTERM: stopping after iteration" in text
+  ckpts = sorted((root / "s").glob("model_*.pt"))
+  assert len(ckpts) == 1 and 1 <= int(ckpts[0].stem.split("_")[1]) < 10000
+  assert list((root / "s").glob("events.out.tfevents.*"))

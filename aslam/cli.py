@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib
+import os
 import sys
 
 # name -> (module, function, one-line help)
@@ -29,8 +30,25 @@ def _usage() -> str:
   return "\n".join(lines)
 
 
+def _is_user_error(e: BaseException) -> bool:
+  """Bad flag values, missing / corrupt / foreign files, unwritable outputs, unknown names: aslam
+  raises these as ValueError subclasses (UserError, SceneError, CheckpointError, LayoutError, ...),
+  the OS as OSError; an exception class may also opt in with ``user_error = True``."""
+  return isinstance(e, (ValueError, OSError)) or bool(getattr(type(e), "user_error", False))
+
+
+def _one_line(e: BaseException) -> str:
+  text = " ".join(part.strip() for part in str(e).strip().splitlines() if part.strip())
+  return text or type(e).__name__
+
+
 def main(argv: list[str] | None = None) -> None:
+  """Runs one command. A user error ends with one line on stderr naming the problem and exit
+  status 2 (no traceback; ``--debug`` anywhere on the line, or ASLAM_DEBUG=1, shows it); Ctrl-C
+  ends with status 130, SIGTERM with 143, outputs in progress removed."""
   argv = list(sys.argv[1:] if argv is None else argv)
+  debug = "--debug" in argv or os.environ.get("ASLAM_DEBUG", "") not in ("", "0")
+  argv = [a for a in argv if a != "--debug"]
   if not argv or argv[0] in ("-h", "--help", "help"):
     print(_usage())
     return
@@ -40,9 +58,30 @@ def main(argv: list[str] | None = None) -> None:
     raise SystemExit(2)
   import tyro
 
+  from aslam.safety import terminate_raises
+
   module, func, help_text = COMMANDS[name]
-  fn = getattr(importlib.import_module(module), func)
-  tyro.cli(fn, args=rest, prog=f"aslam {name}", description=help_text)
+  try:
+    with terminate_raises():
+      fn = getattr(importlib.import_module(module), func)
+      tyro.cli(fn, args=rest, prog=f"aslam {name}", description=help_text)
+  except KeyboardInterrupt:
+    if debug:
+      raise
+    print(f"aslam {name}: interrupted", file=sys.stderr)
+    raise SystemExit(130) from None
+  except SystemExit as e:
+    if isinstance(e.code, str):  # raise SystemExit("message"): a user error
+      if debug:
+        raise
+      print(_one_line(e), file=sys.stderr)
+      raise SystemExit(2) from None
+    raise
+  except Exception as e:
+    if debug or not _is_user_error(e):
+      raise
+    print(f"aslam {name}: error: {_one_line(e)}", file=sys.stderr)
+    raise SystemExit(2) from None
 
 
 if __name__ == "__main__":

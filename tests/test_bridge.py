@@ -325,7 +325,7 @@ def test_finetune_with_gtsam_end_to_end_writes_checkpoint(tmp_path):
     )
   )  # fmt: skip
   with pytest.raises(FileNotFoundError, match="nope"):
-    main(["finetune", "--checkpoint", str(tmp_path / "nope.pt"), "--device", "cpu"])
+    main(["--debug", "finetune", "--checkpoint", str(tmp_path / "nope.pt"), "--device", "cpu"])
   args = ["finetune", "--checkpoint", str(base), "--external", "gtsam", "--num-envs", "2", "--iterations", "1", "--steps-per-env", "8"]
   args += ["--device", "cpu", "--log-root", str(tmp_path), "--run-name", "ft", "--t-bridge", "8", "--save-interval", "1"]
   main(args)

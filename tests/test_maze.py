@@ -182,7 +182,10 @@ def raw() -> dict:
 
 @pytest.fixture(scope="module")
 def layouts():
-  return load_layouts(LAYOUT_FILE)
+  from aslam.scenes.maze import LayoutWarning
+
+  with pytest.warns(LayoutWarning, match=r"env3: overlapping obstacles: rects\[4\] and rects\[6\]"):  # the paper's env3 has one overlap
+    return load_layouts(LAYOUT_FILE)
 
 
 # --- parsing ----------------------------------------------------------------------------------
@@ -416,3 +419,128 @@ def test_missing_layout_file_and_unknown_scene(tmp_path):
   with pytest.raises(LayoutError, match="nosuchmaze"):
     write_scenes(tmp_path / "ok.json", tmp_path / "out", ["nosuchmaze"])
   assert not (tmp_path / "out").exists() or not list((tmp_path / "out").iterdir())
+
+
+# --- hostile layouts --------------------------------------------------------------------------
+
+HOSTILE_NAMES = ["../../escaped", "/tmp/abs_escape_aslam", "a/b", "..", ".hidden", 'q"><geom name="x', "a&b<c>--d", "new\nline"]
+
+
+def test_hostile_names_stay_inside_out_dir(tmp_path):
+  """Layout keys with ../, absolute paths or XML metacharacters: files only inside --out-dir, valid XML, name kept in model=."""
+  layout = {**GOOD_HEAD, **{n: {"rects": [[1.0, 1.0, 1.0, 1.0]]} for n in HOSTILE_NAMES}}
+  (tmp_path / "hostile.json").write_text(json.dumps(layout))
+  out = tmp_path / "deep" / "out"
+  written = write_scenes(tmp_path / "hostile.json", out)
+  assert len(written) == len(HOSTILE_NAMES)
+  for p in written:
+    assert p.resolve().parent == out.resolve() and not p.name.startswith(".")
+  assert sorted(p.name for p in (tmp_path).rglob("*.xml")) == sorted(p.name for p in written)
+  assert not Path("/tmp/abs_escape_aslam.xml").exists() and not (tmp_path / "escaped.xml").exists()
+  models = set()
+  for p in written:
+    root = ET.parse(p).getroot()  # well-formed XML (an unescaped quote or '-->' would break it)
+    models.add(root.get("model"))
+    assert [c for c in root if c.tag == "worldbody"] and not root.findall(".//geom[@name='x']")
+    mujoco.MjModel.from_xml_path(str(p))
+  assert models == set(HOSTILE_NAMES)
+  # two names that map to the same file are refused before anything is written
+  (tmp_path / "clash.json").write_text(json.dumps({**GOOD_HEAD, "a/b": {"rects": []}, "a_b": {"rects": []}}))
+  with pytest.raises(LayoutError, match="a_b.xml"):
+    write_scenes(tmp_path / "clash.json", tmp_path / "clash")
+  assert not (tmp_path / "clash").exists()
+
+
+def test_comment_text_is_escaped():
+  from aslam.scenes.maze import xml_comment_text
+
+  for evil in ["x-->y", "a--b", "line\nbreak", "end-", "---->"]:
+    safe = xml_comment_text(evil)
+    assert "--" not in safe and "\n" not in safe and not safe.endswith("-")
+    ET.fromstring(f"<a><!-- {safe} --></a>")
+
+
+@pytest.mark.parametrize(
+  ("entries", "needle"),
+  [
+    ({"spawn_regions": [[100.0, 100.0, 101.0, 101.0]]}, "spawn_regions[0]"),
+    ({"spawn_regions": [[0.0, 0.0, 1.0, 1.0]]}, "interior"),  # overlaps the border
+    ({"spawn_regions": [[2.0, 2.0, 1.0, 3.0]]}, "x_max > x_min"),
+    ({"spawn_regions": []}, "empty"),
+    ({"rects": [[3.5, 1.0, 1.0, 1.0]]}, "rects[0]: reaches outside the arena"),
+    ({"rects": [], "tris": [[0.5, 0.5, 1.0, -0.5, 1.5, 0.5]]}, "tris[0]: reaches outside"),
+  ],
+)
+def test_layout_geometry_is_checked(tmp_path, entries, needle):
+  path = tmp_path / "bad.json"
+  path.write_text(json.dumps(_scene(**entries)))
+  with pytest.raises(LayoutError) as e:
+    load_layouts(path)
+  assert needle in str(e.value)
+
+
+def test_overlapping_rects_warn(tmp_path):
+  from aslam.scenes.maze import LayoutWarning
+
+  path = tmp_path / "ov.json"
+  path.write_text(json.dumps(_scene(rects=[[1.0, 1.0, 1.0, 1.0], [1.5, 1.5, 1.0, 1.0], [3.0, 3.0, 0.5, 0.5]])))
+  with pytest.warns(LayoutWarning, match=r"rects\[0\] and rects\[1\]"):
+    load_layouts(path)
+  path.write_text(json.dumps(_scene(rects=[[1.0, 1.0, 1.0, 1.0], [2.0, 1.0, 1.0, 1.0]])))  # sharing an edge is fine
+  import warnings
+
+  with warnings.catch_warnings():
+    warnings.simplefilter("error", LayoutWarning)
+    load_layouts(path)
+
+
+def test_large_rough_arena_is_fast_and_bounded(tmp_path):
+  """The bump test uses a spatial hash: a 40 m arena with 150 rects and 5 cm bumps (~6,400 of
+  them; quadratic tests took ~20 s) takes a few seconds; a 1 mm bump length is refused by size."""
+  import random
+  import time
+
+  rng = random.Random(0)
+  rects = []
+  for _ in range(150):
+    x, y = rng.uniform(1, 38), rng.uniform(1, 38)
+    rects.append([x, y, min(rng.uniform(0.3, 1.5), 39.5 - x), min(rng.uniform(0.3, 1.5), 39.5 - y)])
+  rough = {"bump_depth": 0.05, "bump_length": 0.05, "bump_probability": 0.5}
+  layout = {"arena": [40, 40], "border_thickness": 0.2, "wall_height": 0.5, "big": {"rects": rects, "rough_walls": rough}}
+  (tmp_path / "big.json").write_text(json.dumps(layout))
+  import warnings
+
+  with warnings.catch_warnings():
+    warnings.simplefilter("ignore")
+    lay = load_layouts(tmp_path / "big.json")["big"]
+  t0 = time.perf_counter()
+  text = layout_to_mjcf(lay)
+  assert time.perf_counter() - t0 < 8.0
+  assert text.count('name="bump_') > 5000
+  layout["big"]["rough_walls"] = {**rough, "bump_length": 0.001}
+  (tmp_path / "big.json").write_text(json.dumps(layout))
+  with pytest.raises(LayoutError, match="max_geoms"), warnings.catch_warnings():
+    warnings.simplefilter("ignore")
+    load_layouts(tmp_path / "big.json")
+  from aslam.scenes.maze import LayoutLimits
+
+  with pytest.raises(LayoutError, match="max_arena"):
+    load_layouts(tmp_path / "big.json", LayoutLimits(max_arena=10.0))
+
+
+def test_maze2mjcf_cli_errors_are_one_line(tmp_path):
+  """A bad layout or an unwritable --out-dir: status 2, one line naming the problem, nothing written."""
+  (tmp_path / "bad.json").write_text(json.dumps(_scene(spawn_regions=[[100.0, 100.0, 101.0, 101.0]])))
+  blocker = tmp_path / "file"
+  blocker.write_text("x")
+  cases = [
+    ([str(tmp_path / "bad.json"), "--out-dir", str(tmp_path / "o")], "spawn_regions[0]"),
+    ([str(tmp_path / "absent.json"), "--out-dir", str(tmp_path / "o")], "absent.json"),
+    ([str(LAYOUT_FILE), "--out-dir", str(blocker / "sub")], "not a folder"),
+  ]
+  for args, needle in cases:
+    res = subprocess.run([sys.executable, "-m", "aslam", "maze2mjcf", *args], capture_output=True, text=True, timeout=120, cwd=REPO)
+    assert res.returncode == 2, res.stderr
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and needle in lines[0] and "Traceback" not in res.stderr, res.stderr
+    assert not (tmp_path / "o").exists()

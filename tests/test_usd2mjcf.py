@@ -767,8 +767,9 @@ def test_cli_both_entry_points(l_stage: Path, tmp_path: Path, capsys) -> None:
   main(["usd2mjcf", str(l_stage), "-o", str(tmp_path / "a.xml"), "--collision", "hull"])
   assert "wrote" in capsys.readouterr().out
   assert load(tmp_path / "a.xml")[0].ngeom >= 2
-  with pytest.raises(SystemExit, match="usd2mjcf: error: USD file not found"):
+  with pytest.raises(SystemExit) as e:
     main(["usd2mjcf", str(tmp_path / "none.usda"), "-o", str(tmp_path / "b.xml")])
+  assert e.value.code == 2 and "usd2mjcf: error: USD file not found" in capsys.readouterr().err
   r = subprocess.run(
     [sys.executable, str(REPO / "tools" / "usd2mjcf.py"), str(l_stage), "--output", str(tmp_path / "c.xml"), "--collision", "boxes"],
     capture_output=True,

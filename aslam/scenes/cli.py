@@ -2,26 +2,35 @@
 
 from __future__ import annotations
 
+import sys
+import warnings
 from pathlib import Path
 from typing import Literal
 
 from tyro.conf import Positional
 
-from aslam.scenes.maze import write_scenes
+from aslam.scenes.maze import LayoutLimits, LayoutWarning, write_scenes
 from aslam.scenes.procedural import ProceduralConfig
 
 _PROC = ProceduralConfig()
+_LIMITS = LayoutLimits()
 
 
-def maze2mjcf(layout: Positional[Path], out_dir: Path = Path("assets/mjcf"), names: tuple[str, ...] = ()) -> None:
+def maze2mjcf(layout: Positional[Path], out_dir: Path = Path("assets/mjcf"), names: tuple[str, ...] = (), limits: LayoutLimits = _LIMITS) -> None:
   """Writes one MJCF scene per layout of LAYOUT (a JSON file in the paper_mazes.json schema).
 
   Args:
     layout: the layout file.
-    out_dir: folder for <name>.xml.
+    out_dir: folder for <name>.xml (a name's characters outside [A-Za-z0-9_.-] become '_').
     names: scenes to write (default: all in the file).
+    limits: size limits of a layout (arena, obstacles, geoms).
   """
-  for p in write_scenes(layout, out_dir, list(names) or None):
+  with warnings.catch_warnings(record=True) as caught:
+    warnings.simplefilter("always", LayoutWarning)
+    written = write_scenes(layout, out_dir, list(names) or None, limits)
+  for w in caught:
+    print(f"warning: {w.message}", file=sys.stderr)
+  for p in written:
     print(f"wrote {p}")
 
 

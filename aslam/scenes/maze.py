@@ -29,12 +29,27 @@ from __future__ import annotations
 
 import json
 import math
+import re
+import warnings
+from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
+from xml.sax.saxutils import quoteattr
 
 import numpy as np
 
-__all__ = ["MazeLayout", "RoughWalls", "layout_to_dict", "load_layouts", "layout_to_mjcf", "write_scenes"]
+__all__ = [
+  "MazeLayout",
+  "RoughWalls",
+  "LayoutLimits",
+  "LayoutWarning",
+  "layout_to_dict",
+  "load_layouts",
+  "layout_to_mjcf",
+  "write_scenes",
+  "scene_file_name",
+  "xml_comment_text",
+]
 
 _EPS = 1e-9
 
@@ -69,6 +84,41 @@ class LayoutError(ValueError):
   """A layout file that does not follow the schema."""
 
 
+class LayoutWarning(UserWarning):
+  """A layout that converts but is probably not what was meant (e.g. overlapping obstacles)."""
+
+
+@dataclass(frozen=True)
+class LayoutLimits:
+  """Size limits of ``maze2mjcf`` (a layout file is untrusted input: these bound the work)."""
+
+  max_arena: float = 1000.0
+  """Largest arena width or height (m)."""
+  max_obstacles: int = 100_000
+  """Most rects + tris + circles of one scene."""
+  max_geoms: int = 200_000
+  """Most geoms of one generated scene: obstacles, border and the rough walls' bumps (counted
+  before they are drawn, as edge segments x bump_probability)."""
+
+
+_LIMITS = LayoutLimits()
+
+
+def scene_file_name(name: str) -> str:
+  """The file stem of a layout's scene: its name with every character outside [A-Za-z0-9_.-]
+  replaced by '_' and leading dots removed, so a name never leaves the output folder."""
+  stem = re.sub(r"[^A-Za-z0-9_.-]", "_", name).lstrip(".")
+  return stem[:128] or "scene"
+
+
+def xml_comment_text(text: str) -> str:
+  """``text`` safe inside an XML comment: one line, no '--' (so no '-->'), printable characters only."""
+  text = "".join(c if c.isprintable() else " " for c in text)
+  while "--" in text:
+    text = text.replace("--", "- -")
+  return text.rstrip("-")
+
+
 def _num_list(obj, n: int, what: str) -> tuple[float, ...]:
   if not isinstance(obj, (list, tuple)) or len(obj) != n:
     raise LayoutError(f"{what}: expected a list of {n} numbers, got {obj!r}")
@@ -98,8 +148,14 @@ def _list_entry(scene: dict, key: str, name: str) -> list:
   return val
 
 
-def load_layouts(path: str | Path) -> dict[str, MazeLayout]:
-  """Reads every scene of a layout file. Raises LayoutError naming the bad entry."""
+def load_layouts(path: str | Path, limits: LayoutLimits = _LIMITS) -> dict[str, MazeLayout]:
+  """Reads every scene of a layout file. Raises LayoutError naming the bad entry.
+
+  Obstacles must lie inside the arena, spawn regions inside its border with positive area, and
+  the scene within ``limits``; obstacles that overlap each other only warn (LayoutWarning), except
+  in files written by ``aslam procgen`` (a top-level ``generator`` entry), whose wall pieces
+  overlap at their joints by construction.
+  """
   path = Path(path)
   try:
     raw = json.loads(path.read_text())
@@ -131,6 +187,11 @@ def load_layouts(path: str | Path) -> dict[str, MazeLayout]:
     height = _num(scene.get("wall_height", height0), f"{where} wall_height")
     if min(arena) <= 2 * border or border < 0 or height <= 0:
       raise LayoutError(f"{where} arena {list(arena)}, border {border}, wall height {height} make no room")
+    if max(arena) > limits.max_arena:
+      raise LayoutError(f"{where} arena {list(arena)} is larger than {limits.max_arena:g} m (max_arena; raise it with --limits.max-arena)")
+    n_obs = sum(len(_list_entry(scene, k, name)) for k in ("rects", "tris", "circles"))
+    if n_obs > limits.max_obstacles:
+      raise LayoutError(f"{name}: {n_obs} obstacles, more than {limits.max_obstacles} (max_obstacles; raise it with --limits.max-obstacles)")
     rects = [_num_list(r, 4, f"{name}.rects[{i}]") for i, r in enumerate(_list_entry(scene, "rects", name))]
     for i, r in enumerate(rects):
       if r[2] <= 0 or r[3] <= 0:
@@ -159,7 +220,10 @@ def load_layouts(path: str | Path) -> dict[str, MazeLayout]:
     for i, c in enumerate(circles):
       if c[2] <= 0:
         raise LayoutError(f"{name}.circles[{i}]: radius must be positive, got {c}")
-    layouts[name] = MazeLayout(name, arena, border, height, rects, tris, rough, spawn, circles)
+    layout = MazeLayout(name, arena, border, height, rects, tris, rough, spawn, circles)
+    _check_geometry(layout, warn_overlaps="generator" not in raw)
+    _check_size(layout, limits)
+    layouts[name] = layout
   if not layouts:
     raise LayoutError(f"{path}: no scene (an object with 'rects') found")
   return layouts
@@ -186,7 +250,109 @@ def layout_to_dict(layout: MazeLayout, **extra) -> dict:
   return d
 
 
+def _check_geometry(layout: MazeLayout, warn_overlaps: bool = True) -> None:
+  """Obstacles inside the arena, spawn regions inside its border with positive area (LayoutError);
+  obstacles that overlap each other warn."""
+  w, h = layout.arena
+  b, name = layout.border, layout.name
+  tol = 1e-9
+  circles = [np.array([[x - r, y - r], [x + r, y + r]]) for x, y, r in layout.circles]
+  for kind, items in (
+    ("rects", [_rect_poly(*r) for r in layout.rects]),
+    ("tris", [np.array(t).reshape(3, 2) for t in layout.tris]),
+    ("circles", circles),
+  ):
+    for i, poly in enumerate(items):
+      if poly.min() < -tol or poly[:, 0].max() > w + tol or poly[:, 1].max() > h + tol:
+        raise LayoutError(f"{name}.{kind}[{i}]: reaches outside the arena [0, {w:g}] x [0, {h:g}] (layout frame: lower-left corner at 0, 0)")
+  if layout.spawn_regions is not None and not layout.spawn_regions:
+    raise LayoutError(f"{name}.spawn_regions: empty list (omit the key to spawn anywhere inside the border)")
+  for i, (x0, y0, x1, y1) in enumerate(layout.spawn_regions or []):
+    if not (x1 > x0 and y1 > y0):
+      raise LayoutError(f"{name}.spawn_regions[{i}]: [x_min, y_min, x_max, y_max] needs x_max > x_min and y_max > y_min, got {[x0, y0, x1, y1]}")
+    if x0 < b - tol or y0 < b - tol or x1 > w - b + tol or y1 > h - b + tol:
+      raise LayoutError(
+        f"{name}.spawn_regions[{i}]: {[x0, y0, x1, y1]} is not inside the arena's interior [{b:g}, {w - b:g}] x [{b:g}, {h - b:g}] "
+        "(layout frame: lower-left corner at 0, 0)"
+      )
+  if not warn_overlaps:
+    return
+  polys = _obstacle_polys(layout)[4:]
+  labels = [f"rects[{i}]" for i in range(len(layout.rects))] + [f"tris[{i}]" for i in range(len(layout.tris))]
+  labels += [f"circles[{i}]" for i in range(len(layout.circles))]
+  grid = _PolyGrid(max(w, h) / 64)
+  pairs = []
+  for i, poly in enumerate(polys):
+    pairs += [(j, i) for j in grid.overlapping(poly)]
+    grid.add(poly)
+  if pairs:
+    shown = ", ".join(f"{labels[a]} and {labels[c]}" for a, c in pairs[:5]) + (f" (and {len(pairs) - 5} more)" if len(pairs) > 5 else "")
+    warnings.warn(f"{name}: overlapping obstacles: {shown}", LayoutWarning, stacklevel=3)
+
+
+def _check_size(layout: MazeLayout, limits: LayoutLimits) -> None:
+  """The scene's geom count (obstacles, border, and the rough walls' expected bumps) is within ``limits.max_geoms``."""
+  n = 4 + len(layout.rects) + len(layout.tris) + len(layout.circles)
+  if layout.rough is not None:
+    segments = 0
+    polys = _obstacle_polys(layout)
+    for poly in polys[: len(polys) - len(layout.circles)]:
+      edges = np.linalg.norm(np.roll(poly, -1, axis=0) - poly, axis=1)
+      segments += int(np.floor(edges / layout.rough.length + 1e-6).sum())
+    n += int(math.ceil(segments * layout.rough.probability))
+  if n > limits.max_geoms:
+    raise LayoutError(
+      f"{layout.name}: would have about {n:,} geoms (rough walls: one bump per bump_length of wall with bump_probability), "
+      f"more than {limits.max_geoms:,} (max_geoms): use a larger bump_length or raise --limits.max-geoms"
+    )
+
+
 # --- 2D geometry -------------------------------------------------------------------------
+
+
+class _PolyGrid:
+  """A spatial hash of convex polygons: ``overlapping`` tests a polygon only against those whose
+  bounding boxes share a grid cell with it (linear scans made the bump test quadratic)."""
+
+  def __init__(self, cell: float):
+    self.cell = float(cell)
+    self.cells: dict[tuple[int, int], list[int]] = defaultdict(list)
+    self.polys: list[np.ndarray] = []
+    self.lo: list[np.ndarray] = []
+    self.hi: list[np.ndarray] = []
+
+  def _keys(self, lo: np.ndarray, hi: np.ndarray):
+    i0, j0 = np.floor(lo / self.cell).astype(int)
+    i1, j1 = np.floor(hi / self.cell).astype(int)
+    return ((i, j) for i in range(i0, i1 + 1) for j in range(j0, j1 + 1))
+
+  def add(self, poly: np.ndarray) -> None:
+    k = len(self.polys)
+    lo, hi = poly.min(0), poly.max(0)
+    self.polys.append(poly)
+    self.lo.append(lo)
+    self.hi.append(hi)
+    for key in self._keys(lo, hi):
+      self.cells[key].append(k)
+
+  def overlapping(self, poly: np.ndarray, first_only: bool = False) -> list[int]:
+    """Indices of the stored polygons sharing positive area with ``poly`` (sorted; with
+    ``first_only`` at most one)."""
+    lo, hi = poly.min(0), poly.max(0)
+    seen: set[int] = set()
+    out = []
+    for key in self._keys(lo, hi):
+      for k in self.cells.get(key, ()):
+        if k in seen:
+          continue
+        seen.add(k)
+        if np.any(self.lo[k] >= hi) or np.any(self.hi[k] <= lo):
+          continue
+        if _overlap(poly, self.polys[k]):
+          out.append(k)
+          if first_only:
+            return out
+    return sorted(out)
 
 
 def _signed_area(poly: np.ndarray) -> float:
@@ -238,18 +404,13 @@ def rough_bumps(layout: MazeLayout) -> list[np.ndarray]:
   rng = np.random.default_rng(rw.seed)
   obstacles = _obstacle_polys(layout)
   arena = _rect_poly(0, 0, *layout.arena)
-  # AABB pre-filter (exact: polygons whose AABBs are apart are apart, which the SAT test also finds)
-  olo = np.array([o.min(0) for o in obstacles])
-  ohi = np.array([o.max(0) for o in obstacles])
+  # spatial hashes (exact: only polygons whose AABBs are apart are skipped, and those the SAT test
+  # also finds apart): obstacles can be large (coarse cells), bumps are small (cells of a bump's size)
+  obstacle_grid = _PolyGrid(max(max(layout.arena) / 128, rw.length + rw.depth))
+  for o in obstacles:
+    obstacle_grid.add(o)
+  bump_grid = _PolyGrid(rw.length + rw.depth)
   bumps: list[np.ndarray] = []
-  blo: list[np.ndarray] = []
-  bhi: list[np.ndarray] = []
-
-  def near(box: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    if len(lo) == 0:
-      return np.zeros(0, dtype=int)
-    a, b = box.min(0), box.max(0)
-    return np.nonzero(np.all((lo < b) & (hi > a), axis=1))[0]
 
   for poly in obstacles[: len(obstacles) - len(layout.circles)]:
     for i in range(len(poly)):
@@ -265,12 +426,9 @@ def rough_bumps(layout: MazeLayout) -> list[np.ndarray]:
         p1 = p0 + t * rw.length
         box = np.array([p0, p1, p1 + n * rw.depth, p0 + n * rw.depth])
         inside = np.all(box >= arena.min(0) - 1e-9) and np.all(box <= arena.max(0) + 1e-9)
-        if not inside or any(_overlap(box, obstacles[j]) for j in near(box, olo, ohi)):
-          continue
-        if not any(_overlap(box, bumps[j]) for j in near(box, np.array(blo).reshape(-1, 2), np.array(bhi).reshape(-1, 2))):
+        if inside and not obstacle_grid.overlapping(box, first_only=True) and not bump_grid.overlapping(box, first_only=True):
           bumps.append(box)
-          blo.append(box.min(0))
-          bhi.append(box.max(0))
+          bump_grid.add(box)
   return bumps
 
 
@@ -299,8 +457,8 @@ def layout_to_mjcf(layout: MazeLayout, source: str = "") -> str:
   hz = layout.wall_height / 2
   b = layout.border
   lines = [
-    f'<mujoco model="{layout.name}">',
-    f"  <!-- generated by tools/maze2mjcf.py from {source or 'a layout file'}; do not edit by hand -->",
+    f"<mujoco model={quoteattr(layout.name)}>",
+    f"  <!-- generated by tools/maze2mjcf.py from {xml_comment_text(source or 'a layout file')}; do not edit by hand -->",
     '  <compiler angle="radian"/>',
     '  <visual><global offwidth="1280" offheight="960"/></visual>',
     "  <asset>",
@@ -346,26 +504,37 @@ def layout_to_mjcf(layout: MazeLayout, source: str = "") -> str:
   return "\n".join(lines)
 
 
-def write_scenes(layout_file: str | Path, out_dir: str | Path, names: list[str] | None = None) -> list[Path]:
-  """Writes ``<name>.xml`` for the chosen (default: all) scenes of a layout file.
+def write_scenes(layout_file: str | Path, out_dir: str | Path, names: list[str] | None = None, limits: LayoutLimits = _LIMITS) -> list[Path]:
+  """Writes ``<scene_file_name(name)>.xml`` in ``out_dir`` for the chosen (default: all) scenes of a layout file.
 
-  Each file is written to a temporary name and renamed, so a failure leaves no partial file.
+  A name never leads outside ``out_dir`` (``scene_file_name``); every scene is generated and
+  compiled before the first file is written, and each file is written to a temporary name and
+  renamed, so a failure leaves no partial file.
   """
-  layouts = load_layouts(layout_file)
+  from aslam.safety import atomic_write_text, check_writable, clean_stale_tmp
+
+  out_dir = check_writable(out_dir, "--out-dir")
+  layouts = load_layouts(layout_file, limits)
   names = names or list(layouts)
   missing = [n for n in names if n not in layouts]
   if missing:
     raise LayoutError(f"{layout_file}: no scene named {missing}; it has {sorted(layouts)}")
-  out_dir = Path(out_dir)
-  out_dir.mkdir(parents=True, exist_ok=True)
-  written = []
+  files: dict[str, str] = {}
   for name in names:
-    text = layout_to_mjcf(layouts[name], source=f"{Path(layout_file).name}:{name}")
-    _check_compiles(text, name)
-    target = out_dir / f"{name}.xml"
-    tmp = target.with_suffix(".xml.tmp")
-    tmp.write_text(text)
-    tmp.replace(target)
+    stem = scene_file_name(name)
+    if stem in files:
+      raise LayoutError(f"{layout_file}: scenes {files[stem]!r} and {name!r} would both be written to {stem}.xml")
+    files[stem] = name
+  texts = {}
+  for stem, name in files.items():
+    texts[stem] = layout_to_mjcf(layouts[name], source=f"{Path(layout_file).name}:{name}")
+    _check_compiles(texts[stem], name)
+  out_dir.mkdir(parents=True, exist_ok=True)
+  clean_stale_tmp(out_dir)
+  written = []
+  for stem, text in texts.items():
+    target = out_dir / f"{stem}.xml"
+    atomic_write_text(target, text)
     written.append(target)
   return written
 

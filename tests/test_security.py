@@ -109,7 +109,7 @@ COMMANDS = {
     "--iterations",
     "1",
   ],
-  "demo": lambda ck, out: ["demo", "--checkpoint", str(ck), "--steps", "2", "--num-worlds", "1", "--device", "cpu", "--out", str(out / "demo")],
+  "demo": lambda ck, out: ["demo", "--checkpoint", str(ck), "--steps", "2", "--num-envs", "1", "--device", "cpu", "--out", str(out / "demo")],
   "train": lambda ck, out: [
     "train",
     "--resume",

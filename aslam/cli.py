@@ -20,7 +20,14 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
   "eval": ("aslam.eval.run", "eval", "Evaluate agents (checkpoint, random, frontier) on scenes; write tables and figures."),
   "plot-training": ("aslam.eval.figures", "plot_training", "Plot training curves from a tensorboard run directory."),
   "validate": ("aslam.validate.report", "validate", "Validate the Warp SLAM against gtsam; write a markdown report."),
+  "ros2 explore": (
+    "aslam.ros2.explore",
+    "explore",
+    "The trained explorer as a ROS 2 node: /scan + /odom in, /cmd_vel, /pose, /map, /tf out (no ROS install needed).",
+  ),
+  "sim ros2": ("aslam.ros2.sim_node", "sim_ros2", "One simulated robot as a ROS 2 robot: /scan, /odom, /tf, /clock out, /cmd_vel in."),
 }
+"""Two-word names ('ros2 explore') are subcommands: ``aslam ros2 explore --help``."""
 
 
 def _usage() -> str:
@@ -53,6 +60,8 @@ def main(argv: list[str] | None = None) -> None:
     print(_usage())
     return
   name, rest = argv[0], argv[1:]
+  if rest and f"{name} {rest[0]}" in COMMANDS:
+    name, rest = f"{name} {rest[0]}", rest[1:]
   if name not in COMMANDS:
     print(f"aslam: unknown command '{name}'\n\n{_usage()}", file=sys.stderr)
     raise SystemExit(2)

@@ -39,7 +39,7 @@ from aslam.slam.protocol import SlamBackend
 from aslam.slam.toy import GroundTruthNoiseSlam, growing_cov
 from aslam.uncertainty import UncertaintySignal
 
-__all__ = ["ActiveSlamEnv", "EPISODE_KEYS", "make_slam_backend", "reset_masked"]
+__all__ = ["ActiveSlamEnv", "EPISODE_KEYS", "make_slam_backend", "policy_observation", "reset_masked"]
 
 EPISODE_KEYS = (
   "return",
@@ -81,6 +81,15 @@ def make_slam_backend(cfg: EnvConfig, sim: BatchSim) -> SlamBackend:
       device=sim.device,
     )
   raise ValueError(f"unknown SLAM backend {cfg.slam!r}")
+
+
+def policy_observation(ranges: torch.Tensor, yaw: torch.Tensor, u: torch.Tensor | None) -> torch.Tensor:
+  """The 'policy' observation (N, n_beams + 1 [+ 1]): [ranges (N, n_beams), yaw (N,), U (N,)], U left
+  out when None (the exploratory variant). The one definition used by the env and by the ROS 2 node."""
+  parts = [ranges, yaw[:, None]]
+  if u is not None:
+    parts.append(u[:, None])
+  return torch.cat(parts, dim=-1)
 
 
 def _wrap(a: torch.Tensor) -> torch.Tensor:
@@ -308,10 +317,7 @@ class ActiveSlamEnv(VecEnv):
   def _observe(self) -> TensorDict:
     """A fresh TensorDict (rsl-rl keeps a reference to it across the next step)."""
     sim = self.sim
-    parts = [sim.ranges, sim.imu[:, :1]]
-    if self.cfg.use_uncertainty:
-      parts.append(self.u[:, None])
-    groups = {"policy": torch.cat(parts, dim=-1)}
+    groups = {"policy": policy_observation(sim.ranges, sim.imu[:, 0], self.u if self.cfg.use_uncertainty else None)}
     if self.cfg.privileged_critic:
       est, true = self.est_pose, sim.pose
       c, s = torch.cos(est[:, 2]), torch.sin(est[:, 2])

@@ -1,0 +1,471 @@
+"""``aslam ros2 explore``: the trained explorer as a ROS 2 node for one robot.
+
+Inputs: ``/scan`` (sensor_msgs/LaserScan, any beam count and field of view: resampled to the
+policy's beams by ``aslam.ros2.convert.ScanResampler``) and the robot's odometry, from
+``/odom`` (nav_msgs/Odometry) or from TF odom -> base_footprint on ``/tf``.
+
+Every tick (``rate``, 10 Hz = the training's control period) with a new scan:
+
+1. the Warp SLAM (``aslam.slam.WarpSlam``, one env, CPU) integrates the scan with the odometry
+   increment since the previous scan (the first scan starts the run: the SLAM is reset at the
+   odometry pose, so the map frame coincides with the odom frame at the start);
+2. U from the newest pose covariance (``aslam.uncertainty.UncertaintySignal``, the training's
+   normalization; the first observation shows ``u_at_reset``, as after an env reset);
+3. the observation [ranges, yaw, U] (``aslam.env.env.policy_observation``; yaw = odometry yaw +
+   ``yaw_offset``, the TurtleBot3's odometry yaw comes from its IMU) -> the policy -> (v, w),
+   limited to ``max_linear`` / ``max_angular``; v = 0 while a reading within
+   ``stop_half_angle`` of the heading is closer than ``stop_distance`` (it may still turn);
+4. publishes /cmd_vel, /pose (PoseWithCovarianceStamped in the map frame, covariance converted
+   by ``convert.pose_covariance_ros``), map -> odom on /tf and, every ``map_every`` scans, /map
+   (OccupancyGrid, transient local). Ticks without a new scan repeat the last command.
+
+Watchdog: when the newest scan or odometry is older than its timeout (arrival time), a zero
+Twist goes out at once (a watchdog thread checks every 20 ms) and on every tick until fresh
+input arrives; SIGINT / SIGTERM and any error also end with zero Twists. Malformed messages
+(``convert.MalformedMessage``, or bytes that do not decode) are dropped and counted by reason
+(``stats()``, printed every 10 s and written to ``stats_out``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import signal
+import threading
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Annotated, Literal
+
+import numpy as np
+import torch
+import tyro
+
+from aslam.ros2 import msgs as M
+from aslam.ros2.convert import (
+  MalformedMessage,
+  ScanResampler,
+  between,
+  map_to_odom,
+  occupancy_grid,
+  odometry_pose,
+  pose_covariance_ros,
+  transform,
+  transform_pose,
+  wrap,
+)
+from aslam.ros2.policy import ExplorerPolicy, load_explorer
+from aslam.ros2.transport import LATCHED_QOS, RELIABLE_QOS, SENSOR_QOS, TF_QOS, Transport, make_transport
+
+__all__ = ["ExploreConfig", "ExploreNode", "explore", "robot_lidar_mount"]
+
+
+@dataclass(frozen=True)
+class ExploreConfig:
+  """Topics, frames, rates and limits of the explorer node."""
+
+  scan_topic: str = "/scan"
+  """LaserScan input."""
+  odom_topic: str = "/odom"
+  """Odometry input (with ``odom_source`` 'topic')."""
+  tf_topic: str = "/tf"
+  """TF input (``odom_source`` 'tf') and output (map -> odom)."""
+  cmd_vel_topic: str = "/cmd_vel"
+  """Twist output."""
+  pose_topic: str = "/pose"
+  """PoseWithCovarianceStamped output (the SLAM estimate in ``map_frame``)."""
+  map_topic: str = "/map"
+  """OccupancyGrid output (transient local)."""
+  map_frame: str = "map"
+  odom_frame: str = "odom"
+  base_frame: str = "base_footprint"
+  odom_source: Literal["topic", "tf"] = "topic"
+  """Where the odometry pose comes from: ``odom_topic`` or the TF odom_frame -> base_frame on ``tf_topic``."""
+  rate: float = 10.0
+  """Control ticks per second (the training's control period is 0.1 s)."""
+  max_linear: float | None = None
+  """Largest |v| sent (m/s); None: the policy's own limit (training: 0.4; a TurtleBot3 Burger drives at most 0.22)."""
+  max_angular: float | None = None
+  """Largest |w| sent (rad/s); None: the policy's own limit."""
+  stop_distance: float = 0.2
+  """Safety stop: v = 0 while a reading within ``stop_half_angle`` of the heading is closer (m, from the lidar); 0 disables."""
+  stop_half_angle: float = 1.05
+  """Half-width of the safety stop's sector (rad)."""
+  scan_timeout: float = 0.4
+  """Scans older than this (s, by arrival) are stale: zero Twist."""
+  odom_timeout: float = 0.4
+  """Odometry older than this (s, by arrival) is stale: zero Twist."""
+  map_every: int = 10
+  """Scans between /map publications."""
+  yaw_offset: float = 0.0
+  """Added to the odometry yaw for the policy's yaw observation (rad)."""
+  scan_angle_offset: float = 0.0
+  """Yaw of the scan frame in the base frame (rad), for a lidar mounted rotated."""
+  allow_partial_fov: bool = False
+  """Accept scans narrower than the policy's field of view (uncovered beams read no return); else they are dropped."""
+  lidar_mount: tuple[float, float, float] | None = None
+  """Lidar position in the base frame (m); None: the training robot's (TurtleBot3 Burger, x -0.032, z 0.182)."""
+  transport: Literal["cyclone", "rclpy", "auto", "memory"] = "cyclone"
+  """'cyclone': DDS through cyclonedds (loopback only unless CYCLONEDDS_URI is set); 'rclpy' needs a sourced ROS 2."""
+  domain_id: int | None = None
+  """DDS domain; None: $ROS_DOMAIN_ID or 0."""
+
+  def __post_init__(self) -> None:
+    if not self.rate > 0:
+      raise ValueError(f"rate must be > 0, got {self.rate}")
+    for name in ("scan_timeout", "odom_timeout"):
+      if not getattr(self, name) > 0:
+        raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+    for name in ("max_linear", "max_angular"):
+      v = getattr(self, name)
+      if v is not None and not v >= 0:
+        raise ValueError(f"{name} must be >= 0, got {v}")
+    if self.stop_distance < 0 or self.stop_half_angle < 0:
+      raise ValueError("stop_distance and stop_half_angle must be >= 0")
+    if self.map_every < 1:
+      raise ValueError(f"map_every must be >= 1, got {self.map_every}")
+    if self.odom_source not in ("topic", "tf"):
+      raise ValueError(f"odom_source must be 'topic' or 'tf', got {self.odom_source!r}")
+
+
+def robot_lidar_mount() -> tuple[float, float, float]:
+  """The lidar site of the project's TurtleBot3 model, in the base frame."""
+  import mujoco
+
+  from aslam.scenes.registry import robot_path
+
+  m = mujoco.MjModel.from_xml_path(str(robot_path()))
+  site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "lidar")
+  return tuple(float(v) for v in m.site_pos[site])
+
+
+class _Input:
+  """The newest message of one input: value, its stamp (s), arrival (monotonic s), sequence."""
+
+  __slots__ = ("value", "stamp", "arrival", "seq")
+
+  def __init__(self):
+    self.value, self.stamp, self.arrival, self.seq = None, 0.0, -math.inf, 0
+
+
+class ExploreNode:
+  """The explorer (see the module docstring). ``start()`` subscribes and starts the watchdog,
+  ``tick()`` runs one control step (``run()`` loops it at ``cfg.rate``), ``shutdown()`` stops the robot."""
+
+  def __init__(self, cfg: ExploreConfig, policy: ExplorerPolicy, transport: Transport, log=print):
+    self.cfg, self.policy, self.transport, self.log = cfg, policy, transport, log
+    self.resampler = ScanResampler(policy.lidar, cfg.scan_angle_offset, cfg.allow_partial_fov)
+    self.mount = cfg.lidar_mount if cfg.lidar_mount is not None else robot_lidar_mount()
+    self.max_v = policy.v_max if cfg.max_linear is None else cfg.max_linear
+    self.max_w = policy.w_max if cfg.max_angular is None else cfg.max_angular
+    angles = self.resampler.angles
+    self._front = np.abs(angles) <= cfg.stop_half_angle
+    self._lock = threading.Lock()
+    self._pub_lock = threading.Lock()
+    self._scan, self._odom = _Input(), _Input()
+    self._stop = threading.Event()
+    self._watchdog: threading.Thread | None = None
+    self.counts: dict[str, int] = {
+      "scans": 0,
+      "odom": 0,
+      "ticks": 0,
+      "slam_steps": 0,
+      "cmd": 0,
+      "cmd_zero": 0,
+      "stale_stops": 0,
+      "safety_stops": 0,
+      "map": 0,
+    }
+    self.dropped: dict[str, int] = {}
+    self.last_cmd = (0.0, 0.0)
+    self._stale = True
+    self._last_seq = 0
+    self._slam = None
+    self._signal = None
+    self._prev_odom: np.ndarray | None = None
+    self._u = policy.u_at_reset
+    self.map_known = 0
+    """Known cells of the last published map."""
+    self.pose = None
+    """Last SLAM pose (x, y, yaw) in the map frame."""
+    self._warm_up()
+
+  # --- set-up -----------------------------------------------------------------------------
+
+  def _make_slam(self, center: np.ndarray | None):
+    from aslam.slam import WarpSlam
+
+    scfg = self.policy.slam
+    if center is not None:
+      h, w = scfg.grid_size
+      scfg = replace(scfg, grid_origin=(float(center[0]) - 0.5 * w * scfg.resolution, float(center[1]) - 0.5 * h * scfg.resolution))
+    lid = self.policy.lidar
+    return WarpSlam(
+      scfg, num_envs=1, beam_angles=self.resampler.angles, lidar_mount=self.mount, min_range=lid.min_range, max_range=lid.max_range, device="cpu"
+    )
+
+  def _warm_up(self) -> None:
+    """Loads the SLAM's kernels and runs the policy once, before any message is handled."""
+    slam = self._make_slam(None)
+    lid = self.policy.lidar
+    slam.step(torch.full((1, lid.n_beams), lid.max_range), torch.zeros(1, 3))
+    self.policy.reset()
+    self.policy.step(np.zeros(self.policy.obs_dim, dtype=np.float32))
+    self.policy.reset()
+
+  def start(self) -> None:
+    cfg, tr = self.cfg, self.transport
+    self._cmd_pub = tr.publisher(cfg.cmd_vel_topic, M.Twist, RELIABLE_QOS)
+    self._pose_pub = tr.publisher(cfg.pose_topic, M.PoseWithCovarianceStamped, RELIABLE_QOS)
+    self._map_pub = tr.publisher(cfg.map_topic, M.OccupancyGrid, LATCHED_QOS)
+    self._tf_pub = tr.publisher(cfg.tf_topic, M.TFMessage, TF_QOS)
+    tr.subscribe(cfg.scan_topic, M.LaserScan, SENSOR_QOS, self.on_scan, lambda e: self._drop("decode", e))
+    if cfg.odom_source == "topic":
+      tr.subscribe(cfg.odom_topic, M.Odometry, SENSOR_QOS, self.on_odom, lambda e: self._drop("decode", e))
+    else:
+      tr.subscribe(cfg.tf_topic, M.TFMessage, TF_QOS, self.on_tf, lambda e: self._drop("decode", e))
+    self._watchdog = threading.Thread(target=self._watch, name="aslam-ros2-watchdog", daemon=True)
+    self._watchdog.start()
+
+  # --- inputs (transport threads) ---------------------------------------------------------
+
+  def _drop(self, reason: str, err: Exception | None = None) -> None:
+    with self._lock:
+      first = reason not in self.dropped
+      self.dropped[reason] = self.dropped.get(reason, 0) + 1
+    if first:
+      self.log(f"aslam ros2 explore: dropping a malformed message ({reason}): {err}")
+
+  def on_scan(self, msg: M.LaserScan) -> None:
+    try:
+      ranges = self.resampler(msg)
+    except MalformedMessage as e:
+      self._drop("scan_" + e.reason, e)
+      return
+    self._store(self._scan, ranges, M.stamp_seconds(msg.header.stamp), "scans")
+
+  def on_odom(self, msg: M.Odometry) -> None:
+    try:
+      pose = odometry_pose(msg)
+    except MalformedMessage as e:
+      self._drop("odom_" + e.reason, e)
+      return
+    self._store(self._odom, pose, M.stamp_seconds(msg.header.stamp), "odom")
+
+  def on_tf(self, msg: M.TFMessage) -> None:
+    for tr in msg.transforms:
+      if tr.header.frame_id.lstrip("/") == self.cfg.odom_frame and tr.child_frame_id.lstrip("/") == self.cfg.base_frame:
+        try:
+          pose = transform_pose(tr)
+        except MalformedMessage as e:
+          self._drop("tf_" + e.reason, e)
+          continue
+        self._store(self._odom, pose, M.stamp_seconds(tr.header.stamp), "odom")
+
+  def _store(self, slot: _Input, value, stamp: float, counter: str) -> None:
+    with self._lock:
+      slot.value, slot.stamp, slot.arrival = value, stamp, time.monotonic()
+      slot.seq += 1
+      self.counts[counter] += 1
+
+  # --- watchdog and commands --------------------------------------------------------------
+
+  def _is_stale(self, now: float) -> bool:
+    return now - self._scan.arrival > self.cfg.scan_timeout or now - self._odom.arrival > self.cfg.odom_timeout
+
+  def _watch(self) -> None:
+    while not self._stop.wait(0.02):
+      with self._lock:
+        stale = self._is_stale(time.monotonic())
+      if stale and not self._stale:
+        self._stale = True
+        self.counts["stale_stops"] += 1
+        self.publish_cmd(0.0, 0.0)
+
+  def publish_cmd(self, v: float, w: float, fresh_only: bool = False) -> None:
+    """Sends (v, w); with ``fresh_only`` a zero Twist instead when the inputs went stale meanwhile."""
+    with self._pub_lock:
+      if fresh_only:
+        with self._lock:
+          if self._is_stale(time.monotonic()):
+            v = w = 0.0
+      self._cmd_pub.publish(M.Twist(linear=M.Vector3(x=float(v)), angular=M.Vector3(z=float(w))))
+      self.last_cmd = (float(v), float(w))
+      self.counts["cmd"] += 1
+      if v == 0.0 and w == 0.0:
+        self.counts["cmd_zero"] += 1
+
+  def _limit(self, v: float, w: float, ranges: np.ndarray) -> tuple[float, float]:
+    if not (math.isfinite(v) and math.isfinite(w)):
+      return 0.0, 0.0
+    v = min(max(v, -self.max_v), self.max_v)
+    w = min(max(w, -self.max_w), self.max_w)
+    if self.cfg.stop_distance > 0 and v > 0 and float(ranges[self._front].min(initial=np.inf)) < self.cfg.stop_distance:
+      self.counts["safety_stops"] += 1
+      v = 0.0
+    return v, w
+
+  # --- the control step -------------------------------------------------------------------
+
+  def tick(self) -> None:
+    """One control step (see the module docstring)."""
+    self.counts["ticks"] += 1
+    with self._lock:
+      now = time.monotonic()
+      stale = self._is_stale(now)
+      scan, scan_stamp, seq = self._scan.value, self._scan.stamp, self._scan.seq
+      odom = self._odom.value
+    if stale:
+      if not self._stale:
+        self._stale = True
+        self.counts["stale_stops"] += 1
+      self.publish_cmd(0.0, 0.0)
+      return
+    self._stale = False
+    if seq == self._last_seq:  # no new scan since the last step: hold the command
+      self.publish_cmd(*self.last_cmd, fresh_only=True)
+      return
+    self._last_seq = seq
+    pol = self.policy
+    if self._slam is None:  # the run starts: map frame = odom frame at this pose
+      self._slam = self._make_slam(odom)
+      self._slam.reset(torch.zeros(1, dtype=torch.long), torch.as_tensor(odom, dtype=torch.float32)[None])
+      from aslam.uncertainty import UncertaintySignal
+
+      self._signal = UncertaintySignal(pol.uncertainty, 1)
+      pol.reset()
+      u = pol.u_at_reset
+      pose = odom.copy()
+      cov = None
+    else:
+      inc = between(self._prev_odom, odom)
+      p_t, c_t = self._slam.step(torch.as_tensor(scan)[None], torch.as_tensor(inc, dtype=torch.float32)[None])
+      pose, cov = p_t[0].numpy().astype(np.float64), c_t[0].numpy().astype(np.float64)
+      u = float(self._signal(c_t)[0])
+      self.counts["slam_steps"] += 1
+    self._prev_odom = odom
+    self._u, self.pose = u, pose
+    from aslam.env.env import policy_observation
+
+    yaw = torch.tensor([wrap(float(odom[2]) + self.cfg.yaw_offset)])
+    obs = policy_observation(torch.as_tensor(scan)[None], yaw, torch.tensor([u]) if pol.use_uncertainty else None)
+    v, w = self._limit(*pol.step(obs[0].numpy()), scan)
+    self.publish_cmd(v, w, fresh_only=True)
+    self._publish_estimate(pose, cov, odom, scan_stamp)
+
+  def _publish_estimate(self, pose: np.ndarray, cov: np.ndarray | None, odom: np.ndarray, t: float) -> None:
+    cfg = self.cfg
+    cov_ros = pose_covariance_ros(cov if cov is not None else np.zeros((3, 3)), float(pose[2]))
+    msg = M.PoseWithCovarianceStamped(
+      header=M.Header(stamp=M.stamp(t), frame_id=cfg.map_frame),
+      pose=M.PoseWithCovariance(
+        pose=M.Pose(position=M.Point(x=float(pose[0]), y=float(pose[1])), orientation=M.yaw_quaternion(float(pose[2]))), covariance=cov_ros
+      ),
+    )
+    self._pose_pub.publish(msg)
+    self._tf_pub.publish(M.TFMessage(transforms=[transform(cfg.map_frame, cfg.odom_frame, map_to_odom(pose, odom), t)]))
+    if self.counts["slam_steps"] % cfg.map_every == 0:
+      grid = self._slam.logodds[0].numpy()
+      og = occupancy_grid(grid, self._slam.grid_origin, self._slam.cfg.resolution, t, cfg.map_frame)
+      self.map_known = int(np.count_nonzero(np.asarray(og.data) >= 0))
+      self._map_pub.publish(og)
+      self.counts["map"] += 1
+
+  # --- loop -------------------------------------------------------------------------------
+
+  def run(self, duration: float | None = None, stats_every: float = 10.0) -> None:
+    """Ticks at ``cfg.rate`` until ``stop()`` (or ``duration`` seconds); then ``shutdown()``."""
+    period = 1.0 / self.cfg.rate
+    t0 = time.monotonic()
+    nxt, last_log = t0, t0
+    try:
+      while not self._stop.is_set():
+        self.tick()
+        now = time.monotonic()
+        if duration is not None and now - t0 >= duration:
+          break
+        if now - last_log >= stats_every:
+          last_log = now
+          self.log(f"aslam ros2 explore: {self.summary()}")
+        nxt += period
+        if nxt < now - period:  # fell behind (a slow step): do not burst
+          nxt = now
+        self._stop.wait(max(0.0, nxt - time.monotonic()))
+    finally:
+      self.shutdown()
+
+  def stop(self) -> None:
+    self._stop.set()
+
+  def shutdown(self) -> None:
+    """Zero Twists (three, 50 ms apart), then the watchdog ends."""
+    self._stop.set()
+    for _ in range(3):
+      try:
+        self.publish_cmd(0.0, 0.0)
+      except Exception:
+        break
+      time.sleep(0.05)
+    if self._watchdog is not None:
+      self._watchdog.join(timeout=1.0)
+
+  def stats(self) -> dict:
+    with self._lock:
+      return {
+        **self.counts,
+        "dropped": dict(self.dropped),
+        "last_cmd": list(self.last_cmd),
+        "u": self._u,
+        "pose": None if self.pose is None else [float(v) for v in self.pose],
+        "map_known_cells": self.map_known,
+      }
+
+  def summary(self) -> str:
+    s = self.stats()
+    drops = sum(s["dropped"].values())
+    return (
+      f"{s['scans']} scans, {s['odom']} odom, {s['slam_steps']} SLAM steps, cmd {s['last_cmd'][0]:.2f} m/s {s['last_cmd'][1]:.2f} rad/s, "
+      f"U {s['u']:.2f}, map {s['map_known_cells']} cells, {s['stale_stops']} stale stops, {s['safety_stops']} safety stops, {drops} dropped {s['dropped']}"
+    )
+
+
+def explore(
+  policy: str = "env1_uncertainty",
+  config: Annotated[ExploreConfig, tyro.conf.OmitArgPrefixes] = ExploreConfig(),
+  duration: float | None = None,
+  stats_out: Path | None = None,
+) -> dict:
+  """Run the trained explorer as a ROS 2 node (docs/ros2.md) until SIGINT / SIGTERM.
+
+  Args:
+    policy: a shipped policy name, a checkpoint (model_<it>.pt, policy.pt), a run folder, or an exported policy.onnx.
+    config: topics, frames, rate, speed limits, safety stop, watchdog timeouts, transport.
+    duration: stop after this many seconds (default: run until stopped).
+    stats_out: write the node's counters as JSON here at the end.
+  """
+  import warp as wp
+
+  wp.config.quiet = True
+  torch.set_num_threads(1)
+  pol = load_explorer(policy)
+  transport = make_transport(config.transport, config.domain_id, node_name="aslam_explorer")
+  node = ExploreNode(config, pol, transport)
+
+  def on_signal(signum, frame):
+    node.stop()
+
+  old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+  try:
+    node.start()
+    print(f"aslam ros2 explore: policy {pol.name}, {config.scan_topic} + {config.odom_source} -> {config.cmd_vel_topic} at {config.rate} Hz")
+    node.run(duration)
+  finally:
+    for s, h in old.items():
+      signal.signal(s, h)
+    stats = node.stats()
+    print(f"aslam ros2 explore: stopped; {node.summary()}")
+    if stats_out is not None:
+      Path(stats_out).parent.mkdir(parents=True, exist_ok=True)
+      Path(stats_out).write_text(json.dumps(stats, indent=1))
+    transport.close()
+  return stats

@@ -71,8 +71,11 @@ def make_slam_backend(cfg: EnvConfig, sim: BatchSim) -> SlamBackend:
   if cfg.slam == "warp":
     from aslam.slam import WarpSlam
 
+    slam_cfg = cfg.warp_slam
+    if sim.layouts is not None and slam_cfg.grid_origin is None:
+      slam_cfg = layout_slam_grid(slam_cfg, sim.layouts.bank.half_extent)
     return WarpSlam(
-      cfg.warp_slam,
+      slam_cfg,
       num_envs=sim.num_envs,
       beam_angles=sim.lidar.angles_np,
       lidar_mount=sim.robot.lidar_pos,
@@ -90,6 +93,17 @@ def policy_observation(ranges: torch.Tensor, yaw: torch.Tensor, u: torch.Tensor 
   if u is not None:
     parts.append(u[:, None])
   return torch.cat(parts, dim=-1)
+
+
+def layout_slam_grid(slam_cfg, half_extent: tuple[float, float], margin: float = 1.0):
+  """``slam_cfg`` with a grid centred on the origin that covers +-half_extent plus ``margin`` (m): with
+  per-world layouts (all centred on the origin) every world's layout lies inside the one grid size."""
+  import dataclasses
+
+  res = slam_cfg.resolution
+  w = int(math.ceil(2 * (half_extent[0] + margin) / res))
+  h = int(math.ceil(2 * (half_extent[1] + margin) / res))
+  return dataclasses.replace(slam_cfg, grid_size=(h, w), grid_origin=(-0.5 * w * res, -0.5 * h * res))
 
 
 def _wrap(a: torch.Tensor) -> torch.Tensor:
@@ -258,6 +272,8 @@ class ActiveSlamEnv(VecEnv):
   # --- resets -------------------------------------------------------------------------------
 
   def _spawn_pool(self) -> torch.Tensor:
+    if self.sim.layouts is not None:  # per-world layouts: each layout has its own pool (clearance applied there)
+      return self.sim.layouts.spawn.reshape(-1, 3)
     poses = self.sim.spawn_poses_np
     if self.cfg.spawn_clearance > 0:
       segs = obstacle_segments(self.sim.mjm, self.sim.robot.body_id)
@@ -292,8 +308,12 @@ class ActiveSlamEnv(VecEnv):
     return self._obs
 
   def _reset_masked(self, mask: torch.Tensor, poses: torch.Tensor | None = None) -> None:
-    """Resets the envs where ``mask`` (N,) is true to ``poses`` (N, 3) (spawn samples when None)."""
-    if poses is None:
+    """Resets the envs where ``mask`` (N,) is true to ``poses`` (N, 3) (spawn samples when None; with
+    per-world layouts, a new layout for each reset env and a spawn pose in it)."""
+    if poses is None and self.sim.layouts is not None:
+      self.sim.layouts.draw(mask)
+      poses = self.sim.layouts.sample_spawn()
+    elif poses is None:
       poses = self.sample_spawn(self.num_envs)
     reset_masked(self.sim, mask, poses)
     start = self.sim.pose  # the reset poses, yaw wrapped

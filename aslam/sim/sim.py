@@ -21,6 +21,8 @@ import warp as wp
 from aslam.lidar import Lidar, LidarConfig
 from aslam.scenes.registry import compose_scene
 from aslam.sim import kernels as K
+from aslam.sim import layouts as L
+from aslam.sim.layouts import LayoutPoolConfig, is_procedural
 from aslam.sim.spawn import spawn_candidates
 from aslam.warp_util import GraphRunner, default_device, default_num_envs, torch_device
 
@@ -35,7 +37,9 @@ class SimOverflowError(RuntimeError):
 class SimConfig:
   # the four settings every command shares: one flag each, without prefix (--scene, --num-envs, ...)
   scene: Annotated[str, tyro.conf.arg(prefix_name=False)] = "env1"
-  """Built-in scene name (env1, env2, env3, warehouse) or a path to an MJCF scene file."""
+  """Built-in scene name (env1, env2, env3, warehouse), a path to an MJCF scene file, or 'procedural'
+  ('procedural:train[:N]', 'procedural:test[:N]'): a different procedural layout in every world
+  (aslam.sim.layouts, docs/generalization.md)."""
   num_envs: Annotated[int | None, tyro.conf.arg(prefix_name=False)] = 4
   """Number of parallel envs (worlds) N; None: 4096 on CUDA, 4 on CPU."""
   device: Annotated[str | None, tyro.conf.arg(prefix_name=False)] = None
@@ -73,6 +77,8 @@ class SimConfig:
   """Collision-checked spawn poses drawn at start-up; resets pick among them."""
   capture_graph: bool = True
   """On CUDA, capture step and reset as CUDA graphs."""
+  layouts: LayoutPoolConfig = field(default_factory=LayoutPoolConfig)
+  """The layout bank of a 'procedural' scene (ignored for other scenes)."""
 
 
 class BatchSim(GraphRunner):
@@ -101,12 +107,18 @@ class BatchSim(GraphRunner):
     self.wp_device = wp.get_device(self.device)
     self.torch_device = torch_device(self.device)
     self.num_envs = n = cfg.num_envs if cfg.num_envs is not None else default_num_envs(self.device)
-    self.mjm, self.robot = compose_scene(
-      cfg.scene, timestep=cfg.control_dt / cfg.substeps, solver_iterations=cfg.solver_iterations, ls_iterations=cfg.ls_iterations
-    )
-    self.spawn_poses_np = spawn_candidates(self.mjm, self.robot, cfg.spawn_candidates, cfg.spawn_margin, seed=cfg.seed)
+    self.layouts = None
+    """Per-world layouts (aslam.sim.layouts.WorldLayouts) of a 'procedural' scene, else None."""
+    physics = dict(timestep=cfg.control_dt / cfg.substeps, solver_iterations=cfg.solver_iterations, ls_iterations=cfg.ls_iterations)
+    batch_sizes = None
+    if is_procedural(cfg.scene):
+      bank, pool = self._pool_scene(physics)
+      batch_sizes = {f: n for f in L.BATCHED_FIELDS}
+    else:
+      self.mjm, self.robot = compose_scene(cfg.scene, **physics)
+      self.spawn_poses_np = spawn_candidates(self.mjm, self.robot, cfg.spawn_candidates, cfg.spawn_margin, seed=cfg.seed)
     with wp.ScopedDevice(self.device):
-      self.m = mjw.put_model(self.mjm)
+      self.m = mjw.put_model(self.mjm, batch_sizes=batch_sizes)
       self.m.opt.broadphase = mjw.BroadphaseType({"nxn": 0, "sap_tile": 1, "sap_segmented": 2}[cfg.broadphase])
       # solver / line-search iteration caps only bound convergence; buffer overflows stay reported
       quiet = int(mjw.OverflowType.ITERATIONS | mjw.OverflowType.LS_ITERATIONS)
@@ -115,9 +127,16 @@ class BatchSim(GraphRunner):
       self._alloc()
       if cfg.lidar.backend == "mjwarp":
         mjw.forward(self.m, self.d)
-      self.lidar = Lidar(
-        cfg.lidar, self.mjm, n, self.robot.qpos_adr, self.robot.lidar_pos, self.robot.body_id, self.device, seed=cfg.seed, m=self.m, d=self.d
-      )
+      if batch_sizes is not None:
+        self.layouts = L.WorldLayouts(bank, cfg.layouts, *pool, self.m, self.d, n, self.device, seed=cfg.seed)
+      if self.layouts is not None and cfg.lidar.backend == "mesh":
+        self.lidar = L.PoolLidar(cfg.lidar, self.layouts, n, self.robot.qpos_adr, self.robot.lidar_pos, self.device, seed=cfg.seed)
+      else:
+        if self.layouts is not None and cfg.lidar.mjwarp_bvh:
+          raise ValueError("per-world layouts: the mjwarp lidar backend needs mjwarp_bvh=False (its BVH holds one scene)")
+        self.lidar = Lidar(
+          cfg.lidar, self.mjm, n, self.robot.qpos_adr, self.robot.lidar_pos, self.robot.body_id, self.device, seed=cfg.seed, m=self.m, d=self.d
+        )
     self._views()
     self._gen = torch.Generator(device=self.torch_device)
     self._gen.manual_seed(cfg.seed)
@@ -129,6 +148,16 @@ class BatchSim(GraphRunner):
       self._capture_graphs()
 
   # --- set-up ------------------------------------------------------------------------------
+
+  def _pool_scene(self, physics: dict):
+    """Bank and pool model of a 'procedural' scene (aslam.sim.layouts)."""
+    cfg = self.cfg
+    bank = L.bank_from_scene(cfg.scene, cfg.layouts)
+    self.mjm, self.robot, slot_geom, off_pos, off_rot = L.compose_pool_scene(bank, **physics)
+    clearance = max(cfg.layouts.clearance, L.footprint_radius(self.mjm, self.robot) + cfg.spawn_margin)
+    bank.spawn = L.spawn_pools(bank.layouts, cfg.layouts.spawn_per_layout, clearance, self.robot.lidar_pos, seed=cfg.seed)
+    self.spawn_poses_np = bank.spawn[0]
+    return bank, (slot_geom, off_pos, off_rot)
 
   def _alloc(self) -> None:
     n, dev = self.num_envs, self.device
@@ -224,6 +253,8 @@ class BatchSim(GraphRunner):
 
   def _reset_impl(self) -> None:
     d = self.d
+    if self.layouts is not None:
+      self.layouts.apply(self._reset_mask)
     wp.launch(
       K.reset_kernel,
       dim=self.num_envs,
@@ -270,11 +301,18 @@ class BatchSim(GraphRunner):
     return self.spawn_poses[idx]
 
   def reset(self, env_ids: torch.Tensor | None = None, poses: torch.Tensor | None = None) -> None:
-    """Resets the worlds ``env_ids`` (all when None) to ``poses`` (k, 3) or to spawn samples."""
+    """Resets the worlds ``env_ids`` (all when None) to ``poses`` (k, 3) or to spawn samples. With
+    per-world layouts, a reset without poses also draws each reset world's next layout; every reset
+    applies the worlds' ``layouts.next_layout``."""
     if env_ids is None:
       env_ids = torch.arange(self.num_envs, device=self.torch_device)
     env_ids = torch.as_tensor(env_ids, device=self.torch_device).long().reshape(-1)
-    if poses is None:
+    if poses is None and self.layouts is not None:
+      mask = torch.zeros(self.num_envs, dtype=torch.bool, device=self.torch_device)
+      mask[env_ids] = True
+      self.layouts.draw(mask)  # a new layout for each reset world, then a spawn pose in it
+      poses = self.layouts.sample_spawn()[env_ids]
+    elif poses is None:
       poses = self.sample_spawn(len(env_ids))
     self._reset_ids(env_ids, poses)
 

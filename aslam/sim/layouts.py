@@ -1,0 +1,767 @@
+"""A different layout in every world of ONE MJWarp model: a pool of wall geoms posed per world.
+
+The scene ``procedural`` (or ``procedural:test``, docs/generalization.md) is a floor plus a pool of
+static geoms of the world body: ``Kb`` boxes, ``Kc`` cylinders and, per triangle prototype of
+``aslam.scenes.procedural.TRI_PROTOTYPES``, a few triangular mesh prisms. A **bank** of L layouts
+(``LayoutBank``, built once on the host from seeded procedural layouts) holds, per layout and pool
+slot, the slot's pose and size (or "unused") and a pool of collision-free spawn poses.
+
+Each world shows one bank layout. A reset of world w copies its next layout into the world's slots
+on the device (``WorldLayouts.apply``, one kernel inside the sim's reset graph):
+
+- physics: ``Data.geom_xpos`` / ``geom_xmat`` of the slot geoms (MJWarp computes static geoms' poses
+  only once, in ``make_data``, and never again), and the per-world ``Model.geom_size``,
+  ``geom_aabb``, ``geom_rbound`` (``put_model(batch_sizes=...)`` gives them a leading nworld
+  dimension, read as ``[worldid % shape[0]]`` by MJWarp's kernels); unused slots are parked 10 km
+  away and 100 m below the floor, where the broadphase drops them;
+- lidar: the world's primitive records (``PoolLidar``: an analytic 2D ray cast against the world's
+  used boxes, circles and triangles, no BVH), which are the same numbers the physics got.
+
+Which layout comes next is drawn on the device (``draw``: uniform over a window of the bank, the
+curriculum, or ``cycle``), and spawn poses come from that layout's own pool, so automatic resets
+need no host synchronization.
+
+Frame: a layout's point (x, y) is at (x - width/2, y - height/2), as ``layout_to_mjcf`` writes it.
+Spawn poses keep ``clearance`` (2D) between the lidar centre and every obstacle, at least the
+robot's footprint radius around the lidar plus ``margin``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import mujoco
+import numpy as np
+import torch
+import warp as wp
+
+from aslam.lidar.lidar import LidarConfig, _reading, beam_ray, hash_seed
+from aslam.scenes.maze import MazeLayout, _ccw, _rect_poly, rough_bumps
+from aslam.scenes.procedural import TRI_PROTOTYPES, ProceduralConfig, heldout_specs, match_prototype, train_specs
+from aslam.scenes.registry import RobotIndex, compose_scene
+
+__all__ = [
+  "LayoutPoolConfig",
+  "LayoutBank",
+  "WorldLayouts",
+  "PoolLidar",
+  "is_procedural",
+  "parse_procedural",
+  "build_bank",
+  "footprint_radius",
+  "spawn_pools",
+  "bank_from_scene",
+]
+
+PROTOS = tuple(sorted(TRI_PROTOTYPES))
+"""Triangle prototypes in slot-group order."""
+KIND_BOX, KIND_CYL, KIND_TRI0 = 0, 1, 2
+PARK = 1.0e4
+"""Unused slots sit at (PARK + 2 k, PARK, -100) m."""
+
+vec6f = wp.types.vector(length=6, dtype=wp.float32)
+
+
+@dataclass(frozen=True)
+class LayoutPoolConfig:
+  """The bank of layouts of a ``procedural`` scene (SimConfig.layouts)."""
+
+  count: int = 256
+  """Layouts in the bank (training split; the test split has its own count, default 100)."""
+  start: int = 0
+  """Index of the first layout in its split (aslam.scenes.procedural.layout_seed)."""
+  difficulty: tuple[float, float] = (0.0, 1.0)
+  """Difficulty range of the training bank, spread evenly and sorted easy to hard."""
+  generator: ProceduralConfig = field(default_factory=ProceduralConfig)
+  """Layout generator settings."""
+  spawn_per_layout: int = 128
+  """Collision-free spawn poses kept per layout."""
+  clearance: float = 0.35
+  """Smallest 2D distance (m) between the lidar centre and any obstacle at spawn (at least the footprint radius plus margin)."""
+  file: str | None = None
+  """A layout file (the paper_mazes.json schema, e.g. from ``aslam procgen``) whose scenes make the
+  bank instead of generated ones, in file order; a scene's ``difficulty`` key (default 0) orders
+  the curriculum. Triangles must be copies of TRI_PROTOTYPES."""
+  redraw: Literal["random", "cycle"] = "random"
+  """How a reset picks the world's next layout: 'random' (uniform over the curriculum window of the
+  bank) or 'cycle' (world i starts with layout i mod L and steps by N)."""
+
+
+def is_procedural(scene: str) -> bool:
+  return str(scene).split(":")[0] == "procedural"
+
+
+def parse_procedural(scene: str, cfg: LayoutPoolConfig) -> tuple[str, int, int]:
+  """'procedural[:train|:test[:COUNT]]' -> (split, count, start)."""
+  parts = str(scene).split(":")
+  if parts[0] != "procedural" or len(parts) > 3:
+    raise ValueError(f"procedural scene must be 'procedural', 'procedural:train[:N]' or 'procedural:test[:N]', got {scene!r}")
+  split = parts[1] if len(parts) > 1 else "train"
+  if split not in ("train", "test"):
+    raise ValueError(f"procedural scene split must be 'train' or 'test', got {split!r} in {scene!r}")
+  default = cfg.count if split == "train" else 100
+  try:
+    count = int(parts[2]) if len(parts) > 2 else default
+  except ValueError:
+    raise ValueError(f"procedural scene layout count must be an integer, got {parts[2]!r} in {scene!r}") from None
+  if count < 1:
+    raise ValueError(f"procedural scene needs at least 1 layout, got {count} in {scene!r}")
+  return split, count, (cfg.start if split == "train" else 0)
+
+
+# --- host: the bank --------------------------------------------------------------------------
+
+
+def footprint_radius(mjm: mujoco.MjModel, robot: RobotIndex) -> float:
+  """Largest 2D distance from the lidar centre to a point of the robot's collision geoms."""
+  lx, ly = robot.lidar_pos[:2]
+  r = 0.0
+  for g in robot.collision_geoms:
+    px, py = mjm.geom_pos[g, :2]
+    s = mjm.geom_size[g]
+    t = int(mjm.geom_type[g])
+    half = (
+      math.hypot(s[0], s[1]) if t == mujoco.mjtGeom.mjGEOM_BOX else float(s[0]) if t == mujoco.mjtGeom.mjGEOM_CYLINDER else float(mjm.geom_rbound[g])
+    )
+    r = max(r, math.hypot(px - lx, py - ly) + half)
+  return r
+
+
+def _box_record(poly: np.ndarray) -> tuple[tuple[float, float, float], tuple[float, ...]]:
+  """(pose (cx, cy, yaw), record (cx, cy, cos, sin, hx, hy)) of a rectangle polygon (4x2)."""
+  c = poly.mean(0)
+  e0, e1 = poly[1] - poly[0], poly[3] - poly[0]
+  yaw = math.atan2(e0[1], e0[0])
+  hx, hy = np.linalg.norm(e0) / 2, np.linalg.norm(e1) / 2
+  return (c[0], c[1], yaw), (c[0], c[1], math.cos(yaw), math.sin(yaw), hx, hy)
+
+
+def _tri_pose(tri, proto: str) -> tuple[float, float, float]:
+  """(cx, cy, yaw) with R(yaw) v_i + c = w_i for the centred prototype vertices v (some vertex order)."""
+  w = np.asarray(tri, dtype=np.float64).reshape(3, 2)
+  v = np.asarray(TRI_PROTOTYPES[proto], dtype=np.float64)
+  v = v - v.mean(0)
+  c = w.mean(0)
+  for order in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
+    ww = w[list(order)] - c
+    yaw = math.atan2(ww[0, 1], ww[0, 0]) - math.atan2(v[0, 1], v[0, 0])
+    cs, sn = math.cos(yaw), math.sin(yaw)
+    if np.allclose(v @ np.array([[cs, sn], [-sn, cs]]), ww, atol=1e-4):
+      return float(c[0]), float(c[1]), yaw
+  raise ValueError(f"triangle {tuple(tri)} is a mirror image of prototype {proto!r}: the pool holds only rotated copies")
+
+
+def _obstacles_2d(layout: MazeLayout, ox: float, oy: float) -> tuple[list[np.ndarray], np.ndarray]:
+  """Convex polygons (world frame) and circles (n, 3) of a layout."""
+  w, h = layout.arena
+  b = layout.border
+  polys = [_rect_poly(0, 0, w, b), _rect_poly(0, h - b, w, b), _rect_poly(0, b, b, h - 2 * b), _rect_poly(w - b, b, b, h - 2 * b)]
+  polys += [_rect_poly(*r) for r in layout.rects] + rough_bumps(layout)
+  polys += [_ccw(np.asarray(t, dtype=np.float64).reshape(3, 2)) for t in layout.tris]
+  polys = [p - [ox, oy] for p in polys]
+  circ = np.asarray([(x - ox, y - oy, r) for x, y, r in layout.circles], dtype=np.float64).reshape(-1, 3)
+  return polys, circ
+
+
+def obstacle_clearance(points: np.ndarray, polys: list[np.ndarray], circles: np.ndarray) -> np.ndarray:
+  """(K,) signed-free 2D distance from points (K, 2) to the obstacles: 0 inside any obstacle."""
+  from aslam.env.spawn import clearance
+
+  segs = np.concatenate([np.concatenate([p, np.roll(p, -1, axis=0)], axis=1) for p in polys]) if polys else np.zeros((0, 4))
+  d = clearance(points, segs)
+  for p in polys:  # inside a convex CCW polygon: left of every edge
+    a, e = p, np.roll(p, -1, axis=0) - p
+    cross = e[None, :, 0] * (points[:, None, 1] - a[None, :, 1]) - e[None, :, 1] * (points[:, None, 0] - a[None, :, 0])
+    d[np.all(cross >= 0, axis=1)] = 0.0
+  if len(circles):
+    dc = np.linalg.norm(points[:, None, :] - circles[None, :, :2], axis=-1) - circles[None, :, 2]
+    d = np.minimum(d, np.maximum(dc.min(1), 0.0))
+  return d
+
+
+@dataclass
+class LayoutBank:
+  """Host arrays of L layouts in pool form (see the module docstring)."""
+
+  names: list[str]
+  layouts: list[MazeLayout]
+  difficulty: np.ndarray
+  """(L,) difficulty of each layout (the bank is sorted by it for the curriculum)."""
+  group_kind: np.ndarray
+  """(G,) slot kind per group: 0 box, 1 cylinder, 2 + p triangle prototype p."""
+  group_start: np.ndarray
+  """(G,) first slot of each group; group g holds slots [start, start + cap)."""
+  group_cap: np.ndarray
+  count: np.ndarray
+  """(L, G) used slots per group (used slots come first in their group)."""
+  pose: np.ndarray
+  """(L, K, 3) slot pose (x, y, yaw) in the world frame."""
+  rec: np.ndarray
+  """(L, K, 6) lidar record: box (cx, cy, cos, sin, hx, hy), circle (cx, cy, r, ...), triangle (x0, y0, x1, y1, x2, y2)."""
+  used: np.ndarray
+  """(L, K) int32 1 for a used slot."""
+  spawn: np.ndarray
+  """(L, S, 3) collision-free spawn poses per layout."""
+  wall_height: float
+  half_extent: tuple[float, float]
+  """Largest arena half-width and half-height over the bank (m): every layout lies inside +-these."""
+
+  @property
+  def num_slots(self) -> int:
+    return int(self.group_cap.sum())
+
+
+def build_bank(layouts: list[MazeLayout], difficulty: list[float], min_caps: dict | None = None) -> LayoutBank:
+  """Pool form of ``layouts``: slot groups sized for the largest layout (``spawn`` is left empty:
+  ``spawn_pools`` fills it once the robot is known)."""
+  if not layouts:
+    raise ValueError("a layout bank needs at least one layout")
+  heights = {L.wall_height for L in layouts}
+  if len(heights) != 1:
+    raise ValueError(f"every layout of a bank needs the same wall height, got {sorted(heights)}")
+  boxes, cyls, tris = [], [], []
+  for L in layouts:
+    ox, oy = L.arena[0] / 2, L.arena[1] / 2
+    w, h, b = L.arena[0], L.arena[1], L.border
+    polys = [_rect_poly(0, 0, w, b), _rect_poly(0, h - b, w, b), _rect_poly(0, b, b, h - 2 * b), _rect_poly(w - b, b, b, h - 2 * b)]
+    polys += [_rect_poly(*r) for r in L.rects] + rough_bumps(L)
+    boxes.append([_box_record(p - [ox, oy]) for p in polys])
+    cyls.append([((x - ox, y - oy, 0.0), (x - ox, y - oy, r, 0.0, 0.0, 0.0)) for x, y, r in L.circles])
+    per = {p: [] for p in PROTOS}
+    for t in L.tris:
+      name = match_prototype(t)
+      if name is None:
+        raise ValueError(f"layout {L.name}: triangle {tuple(t)} matches no prototype of TRI_PROTOTYPES; the per-world pool holds only those")
+      cx, cy, yaw = _tri_pose(t, name)
+      verts = np.asarray(t, dtype=np.float64).reshape(3, 2) - [ox, oy]
+      per[name].append(((cx - ox, cy - oy, yaw), tuple(verts.ravel())))
+    tris.append(per)
+  min_caps = min_caps or {}
+  caps = [max(max(len(x) for x in boxes), min_caps.get("boxes", 0)), max(max(len(x) for x in cyls), min_caps.get("circles", 0), 1)]
+  caps += [max(max(len(x[p]) for x in tris), min_caps.get(f"tri:{p}", 0), 1) for p in PROTOS]
+  kinds = [KIND_BOX, KIND_CYL] + [KIND_TRI0 + i for i in range(len(PROTOS))]
+  starts = np.concatenate([[0], np.cumsum(caps)[:-1]]).astype(np.int32)
+  K, nl = int(sum(caps)), len(layouts)
+  pose = np.zeros((nl, K, 3))
+  rec = np.zeros((nl, K, 6))
+  used = np.zeros((nl, K), dtype=np.int32)
+  count = np.zeros((nl, len(caps)), dtype=np.int32)
+  for i in range(nl):
+    groups = [boxes[i], cyls[i]] + [tris[i][p] for p in PROTOS]
+    for g, items in enumerate(groups):
+      count[i, g] = len(items)
+      for j, (ps, rc) in enumerate(items):
+        k = starts[g] + j
+        pose[i, k], rec[i, k], used[i, k] = ps, rc, 1
+  spawn = np.zeros((nl, 0, 3))
+  half = (max(L.arena[0] for L in layouts) / 2, max(L.arena[1] for L in layouts) / 2)
+  return LayoutBank(
+    names=[L.name for L in layouts],
+    layouts=list(layouts),
+    difficulty=np.asarray(difficulty, dtype=np.float64),
+    group_kind=np.asarray(kinds, dtype=np.int32),
+    group_start=starts,
+    group_cap=np.asarray(caps, dtype=np.int32),
+    count=count,
+    pose=pose,
+    rec=rec,
+    used=used,
+    spawn=spawn,
+    wall_height=float(layouts[0].wall_height),
+    half_extent=half,
+  )
+
+
+def spawn_pools(layouts: list[MazeLayout], count: int, clearance_m: float, lidar_mount, seed: int = 0) -> np.ndarray:
+  """(L, count, 3) spawn poses per layout (world frame): uniform over the spawn regions (default the
+  interior), yaw uniform, kept when the lidar centre is at least ``clearance_m`` from every obstacle."""
+  if count < 1:
+    raise ValueError(f"spawn_per_layout must be >= 1, got {count}")
+  rng = np.random.default_rng([int(seed), 0x5A17])
+  return np.stack([_spawn_pool(L, count, clearance_m, rng, tuple(lidar_mount[:2])) for L in layouts])
+
+
+def _spawn_pool(layout: MazeLayout, count: int, clearance_m: float, rng: np.random.Generator, lidar_xy=(-0.032, 0.0)) -> np.ndarray:
+  """``count`` poses (world frame) whose lidar centre keeps ``clearance_m`` from every obstacle."""
+  from aslam.sim.spawn import SpawnError
+
+  ox, oy = layout.arena[0] / 2, layout.arena[1] / 2
+  polys, circ = _obstacles_2d(layout, ox, oy)
+  regions = np.asarray(layout.spawn_regions or [(layout.border, layout.border, layout.arena[0] - layout.border, layout.arena[1] - layout.border)])
+  regions = regions - [ox, oy, ox, oy]
+  area = np.prod(regions[:, 2:] - regions[:, :2], axis=1)
+  out = []
+  for _ in range(50):
+    m = 4 * count
+    k = rng.choice(len(regions), size=m, p=area / area.sum())
+    r = regions[k]
+    pose = np.stack([rng.uniform(r[:, 0], r[:, 2]), rng.uniform(r[:, 1], r[:, 3]), rng.uniform(-np.pi, np.pi, m)], axis=1)
+    c, s = np.cos(pose[:, 2]), np.sin(pose[:, 2])
+    lid = np.stack([pose[:, 0] + c * lidar_xy[0] - s * lidar_xy[1], pose[:, 1] + s * lidar_xy[0] + c * lidar_xy[1]], axis=1)
+    ok = obstacle_clearance(lid, polys, circ) >= clearance_m
+    out += list(pose[ok])
+    if len(out) >= count:
+      return np.asarray(out[:count])
+  raise SpawnError(f"layout {layout.name}: found only {len(out)} of {count} spawn poses with {clearance_m} m clearance")
+
+
+def bank_from_scene(scene: str, cfg: LayoutPoolConfig) -> LayoutBank:
+  """The bank of a ``procedural[:split[:N]]`` scene (without spawn pools)."""
+  if cfg.file is not None:
+    import json
+
+    from aslam.scenes.maze import load_layouts
+
+    layouts = list(load_layouts(cfg.file).values())
+    raw = json.loads(Path(cfg.file).read_text())
+    diff = [float(raw[L.name].get("difficulty", 0.0)) if isinstance(raw.get(L.name), dict) else 0.0 for L in layouts]
+    order = np.argsort(diff, kind="stable")
+    return build_bank([layouts[i] for i in order], [diff[i] for i in order])
+  split, count, start = parse_procedural(scene, cfg)
+  specs = heldout_specs(count, start) if split == "test" else train_specs(count, start, cfg.difficulty)
+  layouts = [sp.build(cfg.generator) for sp in specs]
+  return build_bank(layouts, [sp.difficulty for sp in specs])
+
+
+# --- the pool scene --------------------------------------------------------------------------
+
+
+def pool_scene_xml(bank: LayoutBank) -> str:
+  """MJCF of the floor and the parked pool (slot k's geom is named ``slot_<k>``)."""
+  hz = bank.wall_height / 2
+  ex, ey = bank.half_extent
+  lines = [
+    '<mujoco model="procedural_pool">',
+    "  <!-- aslam.sim.layouts: a pool of wall geoms posed per world on the device -->",
+    '  <compiler angle="radian"/>',
+    "  <asset>",
+  ]
+  for p in PROTOS:
+    v = np.asarray(TRI_PROTOTYPES[p], dtype=np.float64)
+    v = v - v.mean(0)
+    verts = [(*q, 0.0) for q in v] + [(*q, bank.wall_height) for q in v]
+    lines.append(f'    <mesh name="tri_{p}" vertex="{" ".join(f"{x:.9g}" for x in np.array(verts).ravel())}"/>')
+  lines += [
+    "  </asset>",
+    "  <default>",
+    '    <default class="wall"><geom type="box" contype="1" conaffinity="2" condim="1" group="0" rgba="0.55 0.57 0.62 1"/></default>',
+    "  </default>",
+    "  <worldbody>",
+    f'    <geom name="floor" type="plane" size="{ex + 1:.6g} {ey + 1:.6g} 0.1" contype="0" conaffinity="0" group="2"/>',
+  ]
+  for g, kind in enumerate(bank.group_kind):
+    for j in range(bank.group_cap[g]):
+      k = int(bank.group_start[g]) + j
+      pos = f"{PARK + 2 * k:.6g} {PARK:.6g} -100"
+      if kind == KIND_BOX:
+        lines.append(f'    <geom name="slot_{k}" class="wall" pos="{pos}" size="0.5 0.5 {hz:.6g}"/>')
+      elif kind == KIND_CYL:
+        lines.append(f'    <geom name="slot_{k}" class="wall" type="cylinder" pos="{pos}" size="0.2 {hz:.6g}"/>')
+      else:
+        lines.append(f'    <geom name="slot_{k}" class="wall" type="mesh" mesh="tri_{PROTOS[kind - KIND_TRI0]}" pos="{pos}"/>')
+  sx, sy = ex - 0.3, ey - 0.3
+  lines += [f'    <site name="spawn_0" type="box" pos="0 0 0.005" size="{sx:.6g} {sy:.6g} 0.005" group="5"/>', "  </worldbody>", "</mujoco>", ""]
+  return "\n".join(lines)
+
+
+def compose_pool_scene(bank: LayoutBank, **kwargs) -> tuple[mujoco.MjModel, RobotIndex, np.ndarray, np.ndarray, np.ndarray]:
+  """The pool scene with the robot; returns (model, robot, slot geom ids (K,), and per prototype the
+  compiled mesh geom's offset: position (P, 3) and rotation (P, 3, 3) from the prototype's frame)."""
+  with tempfile.TemporaryDirectory(prefix="aslam_pool_") as tmp:
+    path = Path(tmp) / "procedural_pool.xml"
+    path.write_text(pool_scene_xml(bank))
+    mjm, robot = compose_scene(path, **kwargs)
+  ids = np.array([mujoco.mj_name2id(mjm, mujoco.mjtObj.mjOBJ_GEOM, f"slot_{k}") for k in range(bank.num_slots)], dtype=np.int32)
+  off_pos = np.zeros((len(PROTOS), 3))
+  off_rot = np.tile(np.eye(3), (len(PROTOS), 1, 1))
+  for i in range(len(PROTOS)):
+    k = int(bank.group_start[KIND_TRI0 + i])
+    g = ids[k]
+    off_pos[i] = mjm.geom_pos[g] - [PARK + 2 * k, PARK, -100]
+    m9 = np.zeros(9)
+    mujoco.mju_quat2Mat(m9, mjm.geom_quat[g])
+    off_rot[i] = m9.reshape(3, 3)
+  return mjm, robot, ids, off_pos, off_rot
+
+
+# --- device: per-world layouts ---------------------------------------------------------------
+
+
+@wp.kernel
+def _apply_kernel(
+  # Model:
+  slot_kind: wp.array[int],
+  slot_geom: wp.array[int],
+  tri_off_pos: wp.array[wp.vec3],
+  tri_off_rot: wp.array[wp.mat33],
+  hz: float,
+  bank_pose: wp.array2d[wp.vec3],
+  bank_rec: wp.array2d[vec6f],
+  bank_used: wp.array2d[int],
+  bank_count: wp.array2d[int],
+  # Data in:
+  mask_in: wp.array[int],
+  next_in: wp.array[int],
+  # Data out:
+  layout_out: wp.array[int],
+  rec_out: wp.array2d[vec6f],
+  count_out: wp.array2d[int],
+  geom_xpos_out: wp.array2d[wp.vec3],
+  geom_xmat_out: wp.array2d[wp.mat33],
+  geom_size_out: wp.array2d[wp.vec3],
+  geom_aabb_out: wp.array3d[wp.vec3],
+  geom_rbound_out: wp.array2d[float],
+):
+  w, k = wp.tid()
+  if mask_in[w] == 0:
+    return
+  lay = next_in[w]
+  if k == 0:
+    layout_out[w] = lay
+  if k < count_out.shape[1]:
+    count_out[w, k] = bank_count[lay, k]
+  g = slot_geom[k]
+  rec = bank_rec[lay, k]
+  rec_out[w, k] = rec
+  if bank_used[lay, k] == 0:
+    geom_xpos_out[w, g] = wp.vec3(10000.0 + 2.0 * float(k), 10000.0, -100.0)
+    return
+  pose = bank_pose[lay, k]
+  c = wp.cos(pose[2])
+  s = wp.sin(pose[2])
+  rz = wp.mat33(c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0)
+  kind = slot_kind[k]
+  if kind == 0:
+    size = wp.vec3(rec[4], rec[5], hz)
+    geom_xpos_out[w, g] = wp.vec3(pose[0], pose[1], hz)
+    geom_xmat_out[w, g] = rz
+    geom_size_out[w, g] = size
+    geom_aabb_out[w, g, 0] = wp.vec3(0.0, 0.0, 0.0)
+    geom_aabb_out[w, g, 1] = size
+    geom_rbound_out[w, g] = wp.length(size)
+  elif kind == 1:
+    r = rec[2]
+    geom_xpos_out[w, g] = wp.vec3(pose[0], pose[1], hz)
+    geom_xmat_out[w, g] = wp.identity(3, dtype=float)
+    geom_size_out[w, g] = wp.vec3(r, hz, 0.0)
+    geom_aabb_out[w, g, 0] = wp.vec3(0.0, 0.0, 0.0)
+    geom_aabb_out[w, g, 1] = wp.vec3(r, r, hz)
+    geom_rbound_out[w, g] = wp.sqrt(r * r + hz * hz)
+  else:
+    p = kind - 2
+    geom_xpos_out[w, g] = wp.vec3(pose[0], pose[1], 0.0) + rz * tri_off_pos[p]
+    geom_xmat_out[w, g] = rz * tri_off_rot[p]
+
+
+class WorldLayouts:
+  """Per-world layouts on the device (see the module docstring).
+
+  Attributes: ``layout`` (N,) int32 torch view, the bank index each world shows; ``next_layout``
+  (N,) what the next reset of each world applies; ``bank`` the host bank.
+  """
+
+  def __init__(self, bank: LayoutBank, cfg: LayoutPoolConfig, slot_geom: np.ndarray, off_pos, off_rot, m, d, nworld: int, device: str, seed: int = 0):
+    self.bank, self.cfg, self.nworld, self.device = bank, cfg, nworld, device
+    self.torch_device = torch.device("cuda", wp.get_device(device).ordinal) if wp.get_device(device).is_cuda else torch.device("cpu")
+    K, G = bank.num_slots, len(bank.group_kind)
+    self.num_slots, self.num_groups = K, G
+    self.m, self.d = m, d
+    dev = device
+    self._slot_kind = wp.array(np.repeat(bank.group_kind, bank.group_cap).astype(np.int32), dtype=int, device=dev)
+    self._slot_geom = wp.array(slot_geom.astype(np.int32), dtype=int, device=dev)
+    self._off_pos = wp.array(off_pos.astype(np.float32), dtype=wp.vec3, device=dev)
+    self._off_rot = wp.array(off_rot.astype(np.float32), dtype=wp.mat33, device=dev)
+    self._bank_pose = wp.array(bank.pose.astype(np.float32), dtype=wp.vec3, device=dev)
+    self._bank_rec = wp.array(bank.rec.astype(np.float32), dtype=vec6f, device=dev)
+    self._bank_used = wp.array(bank.used, dtype=int, device=dev)
+    self._bank_count = wp.array(bank.count, dtype=int, device=dev)
+    self.group_start = wp.array(bank.group_start, dtype=int, device=dev)
+    self.group_kind = wp.array(bank.group_kind, dtype=int, device=dev)
+    self.rec = wp.zeros((nworld, K), dtype=vec6f, device=dev)
+    self.count = wp.zeros((nworld, G), dtype=int, device=dev)
+    self._layout = wp.zeros(nworld, dtype=int, device=dev)
+    self._next = wp.zeros(nworld, dtype=int, device=dev)
+    self.layout = wp.to_torch(self._layout)
+    self.next_layout = wp.to_torch(self._next)
+    self.spawn = torch.as_tensor(bank.spawn, dtype=torch.float32, device=self.torch_device)
+    self._gen = torch.Generator(device=self.torch_device)
+    self._gen.manual_seed(int(seed) + 104729)
+    nl = len(bank.names)
+    self._lo = torch.zeros((), dtype=torch.float32, device=self.torch_device)
+    self._hi = torch.full((), float(nl), dtype=torch.float32, device=self.torch_device)
+    self._draws = torch.zeros(nworld, dtype=torch.long, device=self.torch_device)
+    self.next_layout.copy_(torch.arange(nworld, device=self.torch_device) % nl)
+
+  @property
+  def num_layouts(self) -> int:
+    return len(self.bank.names)
+
+  def set_window(self, lo: float, hi: float) -> None:
+    """Restricts 'random' draws to the bank fraction [lo, hi) (the bank is sorted easy to hard):
+    the curriculum. Device scalars are filled, no host sync."""
+    if not 0.0 <= lo < hi <= 1.0:
+      raise ValueError(f"layout window must satisfy 0 <= lo < hi <= 1, got ({lo}, {hi})")
+    nl = self.num_layouts
+    a = min(int(math.floor(lo * nl)), nl - 1)
+    b = max(int(math.ceil(hi * nl)), a + 1)
+    self._lo.fill_(float(a))
+    self._hi.fill_(float(b))
+
+  def draw(self, mask: torch.Tensor) -> None:
+    """Picks the next layout of the worlds where ``mask`` (N,) is true (on the device)."""
+    mask = torch.as_tensor(mask, device=self.torch_device).bool()
+    if self.cfg.redraw == "cycle":
+      new = (self.next_layout.long() + torch.where(self._draws > 0, self.nworld, 0)) % self.num_layouts
+      self._draws += mask.long()
+    else:
+      u = torch.rand(self.nworld, generator=self._gen, device=self.torch_device)
+      new = (self._lo + u * (self._hi - self._lo)).long().clamp(max=self.num_layouts - 1)
+    self.next_layout.copy_(torch.where(mask, new.to(torch.int32), self.next_layout))
+
+  def assign(self, layout_ids: torch.Tensor) -> None:
+    """Sets every world's next layout: ``layout_ids`` (N,) bank indices."""
+    ids = torch.as_tensor(layout_ids, device=self.torch_device).reshape(-1)
+    if ids.numel() != self.nworld or int(ids.min()) < 0 or int(ids.max()) >= self.num_layouts:
+      raise ValueError(f"assign needs {self.nworld} layout indices in [0, {self.num_layouts})")
+    self.next_layout.copy_(ids.to(torch.int32))
+
+  def sample_spawn(self) -> torch.Tensor:
+    """(N, 3) spawn poses, each from the world's next layout's pool."""
+    j = torch.randint(self.spawn.shape[1], (self.nworld,), generator=self._gen, device=self.torch_device)
+    return self.spawn[self.next_layout.long(), j]
+
+  def apply(self, mask: wp.array) -> None:
+    """Writes the next layout of the masked worlds into their physics and lidar state (graph-capturable)."""
+    m, d = self.m, self.d
+    wp.launch(
+      _apply_kernel,
+      dim=(self.nworld, self.num_slots),
+      inputs=[
+        self._slot_kind,
+        self._slot_geom,
+        self._off_pos,
+        self._off_rot,
+        0.5 * self.bank.wall_height,
+        self._bank_pose,
+        self._bank_rec,
+        self._bank_used,
+        self._bank_count,
+        mask,
+        self._next,
+      ],
+      outputs=[self._layout, self.rec, self.count, d.geom_xpos, d.geom_xmat, m.geom_size, m.geom_aabb, m.geom_rbound],
+    )
+
+  def world_layouts(self) -> list[MazeLayout]:
+    """The layout each world shows now (host read)."""
+    return [self.bank.layouts[i] for i in self.layout.cpu().tolist()]
+
+
+BATCHED_FIELDS = ("geom_size", "geom_aabb", "geom_rbound")
+"""Model fields given a leading nworld dimension for per-world layouts."""
+
+
+# --- the per-world lidar ---------------------------------------------------------------------
+
+
+@wp.func
+def _ray_box(ox: float, oy: float, dx: float, dy: float, r: vec6f) -> float:
+  """Distance along a 2D ray to an oriented box record (cx, cy, cos, sin, hx, hy); -1 for a miss, 0 from inside."""
+  px = ox - r[0]
+  py = oy - r[1]
+  lx = r[2] * px + r[3] * py
+  ly = -r[3] * px + r[2] * py
+  ldx = r[2] * dx + r[3] * dy
+  ldy = -r[3] * dx + r[2] * dy
+  t0 = float(-1.0e30)
+  t1 = float(1.0e30)
+  if wp.abs(ldx) < 1.0e-12:
+    if wp.abs(lx) > r[4]:
+      return -1.0
+  else:
+    a = (-r[4] - lx) / ldx
+    b = (r[4] - lx) / ldx
+    t0 = wp.max(t0, wp.min(a, b))
+    t1 = wp.min(t1, wp.max(a, b))
+  if wp.abs(ldy) < 1.0e-12:
+    if wp.abs(ly) > r[5]:
+      return -1.0
+  else:
+    a = (-r[5] - ly) / ldy
+    b = (r[5] - ly) / ldy
+    t0 = wp.max(t0, wp.min(a, b))
+    t1 = wp.min(t1, wp.max(a, b))
+  if t1 < wp.max(t0, 0.0):
+    return -1.0
+  return wp.max(t0, 0.0)
+
+
+@wp.func
+def _ray_circle(ox: float, oy: float, dx: float, dy: float, r: vec6f) -> float:
+  fx = ox - r[0]
+  fy = oy - r[1]
+  b = fx * dx + fy * dy
+  c = fx * fx + fy * fy - r[2] * r[2]
+  disc = b * b - c
+  if disc < 0.0:
+    return -1.0
+  sq = wp.sqrt(disc)
+  t1 = -b + sq
+  if t1 < 0.0:
+    return -1.0
+  return wp.max(-b - sq, 0.0)
+
+
+@wp.func
+def _ray_segment(ox: float, oy: float, dx: float, dy: float, ax: float, ay: float, bx: float, by: float) -> float:
+  ex = bx - ax
+  ey = by - ay
+  den = dx * ey - dy * ex
+  if wp.abs(den) < 1.0e-12:
+    return -1.0
+  qx = ax - ox
+  qy = ay - oy
+  t = (qx * ey - qy * ex) / den
+  u = (qx * dy - qy * dx) / den
+  if t < 0.0 or u < 0.0 or u > 1.0:
+    return -1.0
+  return t
+
+
+@wp.func
+def _ray_tri(ox: float, oy: float, dx: float, dy: float, r: vec6f) -> float:
+  best = float(-1.0)
+  for e in range(3):
+    i = 2 * e
+    j = 2 * ((e + 1) % 3)
+    t = _ray_segment(ox, oy, dx, dy, r[i], r[i + 1], r[j], r[j + 1])
+    if t >= 0.0 and (best < 0.0 or t < best):
+      best = t
+  return best
+
+
+@wp.kernel
+def _scan_pool(
+  # Model:
+  group_start: wp.array[int],
+  group_kind: wp.array[int],
+  angles: wp.array[float],
+  mount: wp.vec3,
+  qadr: wp.vec3i,
+  noise_sd: float,
+  resolution: float,
+  rmin: float,
+  rmax: float,
+  seed: int,
+  # Data in:
+  rec_in: wp.array2d[vec6f],
+  count_in: wp.array2d[int],
+  qpos_in: wp.array2d[float],
+  mask_in: wp.array[int],
+  counter_in: wp.array[int],
+  # Data out:
+  true_out: wp.array2d[float],
+  ranges_out: wp.array2d[float],
+):
+  w, b = wp.tid()
+  if mask_in[w] == 0:
+    return
+  origin, direction = beam_ray(qpos_in, w, qadr, mount, angles[b])
+  ox = origin[0]
+  oy = origin[1]
+  dx = direction[0]
+  dy = direction[1]
+  limit = 2.0 * rmax
+  best = limit
+  for gi in range(group_start.shape[0]):
+    s0 = group_start[gi]
+    kind = group_kind[gi]
+    for k in range(s0, s0 + count_in[w, gi]):
+      r = rec_in[w, k]
+      t = float(-1.0)
+      if kind == 0:
+        t = _ray_box(ox, oy, dx, dy, r)
+      elif kind == 1:
+        t = _ray_circle(ox, oy, dx, dy, r)
+      else:
+        t = _ray_tri(ox, oy, dx, dy, r)
+      if t >= 0.0 and t < best:
+        best = t
+  hit = best < limit
+  d = float(-1.0)
+  if hit:
+    d = best
+  true_out[w, b] = d
+  rng = wp.rand_init(hash_seed(seed, w), counter_in[w] * angles.shape[0] + b)
+  ranges_out[w, b] = _reading(hit, d, rng, noise_sd, resolution, rmin, rmax)
+
+
+@wp.kernel
+def _min_range(nbeam: int, ranges_in: wp.array2d[float], mask_in: wp.array[int], min_out: wp.array[float]):
+  w = wp.tid()
+  if mask_in[w] == 0:
+    return
+  m = ranges_in[w, 0]
+  for b in range(1, nbeam):
+    m = wp.min(m, ranges_in[w, b])
+  min_out[w] = m
+
+
+class PoolLidar:
+  """The lidar of per-world layouts: the same outputs and conventions as ``aslam.lidar.Lidar``
+  (``true_dist``, ``ranges``, ``min_range``, ``angles_np``), cast analytically in 2D against each
+  world's own used boxes, circles and triangles (walls span the floor to above the beam plane).
+  A beam starting inside an obstacle reads distance 0 (min_range). Cast limit 2 * max_range."""
+
+  def __init__(self, cfg: LidarConfig, layouts: WorldLayouts, nworld: int, qpos_adr, mount, device, seed: int = 0):
+    if cfg.n_beams < 2:
+      raise ValueError(f"lidar needs at least 2 beams, got {cfg.n_beams}")
+    if not (0 < cfg.min_range < cfg.max_range):
+      raise ValueError(f"lidar ranges must satisfy 0 < min_range < max_range, got {cfg.min_range}, {cfg.max_range}")
+    if mount[2] >= layouts.bank.wall_height:
+      raise ValueError(f"lidar at {mount[2]} m sees over walls of {layouts.bank.wall_height} m")
+    self.cfg, self.layouts, self.nworld, self.device, self.seed = cfg, layouts, nworld, device, int(seed)
+    self.qadr = wp.vec3i(*[int(a) for a in qpos_adr])
+    self.mount = wp.vec3(*[float(v) for v in mount])
+    ang = -cfg.fov / 2 + np.arange(cfg.n_beams) * cfg.fov / (cfg.n_beams - 1)
+    self.angles_np = ang.astype(np.float32)
+    self.angles = wp.array(self.angles_np, dtype=float, device=device)
+    self.true_dist = wp.zeros((nworld, cfg.n_beams), dtype=float, device=device)
+    self.ranges = wp.full((nworld, cfg.n_beams), cfg.max_range, dtype=float, device=device)
+    self.min_range = wp.full(nworld, cfg.max_range, dtype=float, device=device)
+
+  def scan(self, qpos: wp.array, mask: wp.array, counter: wp.array) -> None:
+    cfg, L = self.cfg, self.layouts
+    wp.launch(
+      _scan_pool,
+      dim=(self.nworld, cfg.n_beams),
+      inputs=[
+        L.group_start,
+        L.group_kind,
+        self.angles,
+        self.mount,
+        self.qadr,
+        cfg.noise_sd,
+        cfg.resolution,
+        cfg.min_range,
+        cfg.max_range,
+        self.seed,
+        L.rec,
+        L.count,
+        qpos,
+        mask,
+        counter,
+      ],
+      outputs=[self.true_dist, self.ranges],
+      device=self.device,
+    )
+    wp.launch(_min_range, dim=self.nworld, inputs=[cfg.n_beams, self.ranges, mask], outputs=[self.min_range], device=self.device)
+
+
+def replace_layouts(cfg: LayoutPoolConfig, **kw) -> LayoutPoolConfig:
+  return dataclasses.replace(cfg, **kw)

@@ -88,6 +88,11 @@ class EvalOptions:
   """Frontier explorer parameters."""
   raster: RasterConfig = field(default_factory=RasterConfig)
   """Ground-truth free-space raster parameters."""
+  record: Path | None = None
+  """Write one rosbag2 (MCAP) per run under this folder: scan, odom, tf, ground truth, SLAM pose with
+  covariance, map (``aslam.ros2.record``; docs/ros2.md)."""
+  live: bool = False
+  """Serve the first run of each agent and scene live to Foxglove on ws://127.0.0.1:8765 (needs foxglove-sdk)."""
 
 
 @dataclass
@@ -229,11 +234,15 @@ def evaluate_scene(agent, scene: str, opts: EvalOptions, starts: np.ndarray | No
   curve.append(seen.explored(free_t))
   curve_steps.append(0)
   agent.reset(env)
+  from aslam.ros2.record import open_recorder
+
+  rec = open_recorder(opts.record, env, f"{_slug(agent.name)}_{Path(str(scene)).stem}", live=opts.live)
   t0 = time.perf_counter()
   last = 0
   for t in range(1, steps + 1):
     cmd = agent.act(env).to(dev, torch.float32) * active[:, None]
     env.step(_commands_to_actions(cmd, cfg.action))
+    rec.step(active)
     gt[t], est[t], alive[t] = env.true_pose, env.est_pose, active
     u[t] = u_fixed(cov_of(), ucfg.d_min, ucfg.d_max).to(dev) if cov_of else env.u
     contact[t] = (sim.collided > 0) & active
@@ -252,6 +261,8 @@ def evaluate_scene(agent, scene: str, opts: EvalOptions, starts: np.ndarray | No
         )
       if done:
         break
+  for p in rec.close():
+    log(f"  bag: {p}")
   if last < steps:  # every run ended early: pad the records with the final state
     gt[last + 1 :], est[last + 1 :], u[last + 1 :] = gt[last], est[last], u[last]
     final = seen.explored(free_t)

@@ -152,6 +152,8 @@ def play(
   video: Path | None = None,
   video_size: tuple[int, int] = (640, 640),
   stochastic: bool = False,
+  record: Path | None = None,
+  live: bool = False,
 ) -> dict[str, Any]:
   """Roll out a trained policy headless and write a PNG of the SLAM map with the trajectories.
 
@@ -168,6 +170,9 @@ def play(
     video: also write an MP4 of the rollout here.
     video_size: (width, height) of the video.
     stochastic: sample actions instead of taking the mean.
+    record: write the rollout of env 0 as a rosbag2 (MCAP) under this folder (scan, odom, tf, ground
+      truth, SLAM pose with covariance, map; docs/ros2.md).
+    live: serve the rollout live to Foxglove on ws://127.0.0.1:8765 (needs foxglove-sdk).
   """
   from aslam.warp_util import default_device
 
@@ -208,6 +213,9 @@ def play(
 
   obs = env.get_observations()
   actor.reset()
+  from aslam.ros2.record import open_recorder
+
+  rec = open_recorder(record, env, f"play_{path.stem}_{scene_name}", envs=[0], live=live)
   gt, est, us = [env.sim.pose[0].cpu().numpy().copy()], [env.est_pose[0].cpu().numpy().copy()], []
   ret, collided, taken = 0.0, False, 0
   with torch.inference_mode():
@@ -215,6 +223,7 @@ def play(
       taken += 1
       actions = actor(obs, stochastic_output=stochastic)
       obs, reward, done, _ = env.step(actions)
+      rec.step()
       gt.append(env.true_pose[0].cpu().numpy().copy())
       est.append(env.est_pose[0].cpu().numpy().copy())
       us.append(float(env.u[0]))
@@ -229,6 +238,7 @@ def play(
       if bool(done[0]):
         collided = bool(env.terminated[0])
         break
+  bags = rec.close()
   if writer is not None:
     writer.close()
   if view is not None:
@@ -265,5 +275,7 @@ def play(
     plot_rollout(out, gt_a, est_a, segments=segs, title=title + "\n(no SLAM map from this backend: scene obstacles drawn)", collided=collided)
   if video is not None and writer is not None:
     summary["video"] = str(video)
+  if bags:
+    summary["bag"] = str(bags[0])
   print(" | ".join(f"{k} {v}" for k, v in summary.items()))
   return summary

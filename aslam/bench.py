@@ -103,12 +103,7 @@ def _bench_sim_variant(cfg, name: str, reps: int) -> list[_Row]:
   n, device = cfg.num_envs, sim.device
   _drive(sim, 20)
   sim.check()
-  lidar, qpos, ones, counter = sim.lidar, sim.d.qpos, sim._ones, sim._counter
-  rows = [
-    _Row("physics", n, name, time_stage(sim._step_physics, device, reps)),
-    _Row("lidar", n, name, time_stage(lambda: lidar.scan(qpos, ones, counter), device, reps)),
-    _Row("sim step", n, name, time_stage(sim._step_impl, device, reps)),
-  ]
+  rows = [_Row(stage, n, name, time_stage(fn, device, reps)) for stage, fn in sim.timing_stages().items()]
   sim.check()
   print(f"  done N={n} {name}: max contacts in a substep {sim.max_contacts_seen}", flush=True)
   return rows
@@ -131,22 +126,12 @@ def bench_slam(sizes, scene: str, device: str, reps: int, variants=("anchor",)) 
   for n in sizes:
     for variant in variants:
       sim = BatchSim(SimConfig(scene=scene, num_envs=n, device=device, spawn_margin=0.3))
-      slam = WarpSlam(SlamConfig(**SLAM_VARIANTS[variant]), n, sim.lidar.angles_np, sim.robot.lidar_pos, device=device)
+      slam = WarpSlam.from_sim(SlamConfig(**SLAM_VARIANTS[variant]), sim)
       slam.reset(torch.arange(n, device=sim.torch_device), sim.pose.clone())
       for _ in range(30):
         _drive(sim, 1)
         slam.step(sim.ranges, sim.odom)
-      slam._ranges_t.copy_(sim.ranges)
-      slam._odom_t.copy_(sim.odom)
-      stages = {
-        "advance": slam._advance,
-        "match": slam._match,
-        "gauss-newton": lambda s=slam: [f() for _ in range(s.cfg.gn_iterations) for f in (s._linearize, lambda: s._solve(s.cfg.damping, True))],
-        "covariance": lambda s=slam: (s._linearize(), s._solve(0.0, False)),
-        "map update": slam._integrate,
-        "slam step": slam._step_impl,
-      }
-      for name, fn in stages.items():
+      for name, fn in slam.timing_stages(sim.ranges, sim.odom).items():
         rows.append(_Row(name, n, variant, time_stage(fn, device, reps)))
       print(f"  done N={n} {variant}", flush=True)
       del sim, slam
@@ -161,7 +146,7 @@ def slam_accuracy(scene: str, device: str, n: int = 64, steps: int = 600, seed: 
   from aslam.uncertainty import u_fixed
 
   sim = BatchSim(SimConfig(scene=scene, num_envs=n, device=device, seed=seed, spawn_margin=0.3))
-  slam = WarpSlam(slam_cfg or SlamConfig(), n, sim.lidar.angles_np, sim.robot.lidar_pos, device=device)
+  slam = WarpSlam.from_sim(slam_cfg or SlamConfig(), sim)
   slam.reset(torch.arange(n, device=sim.torch_device), sim.pose.clone())
   errs, us, cols = [], [], []
   for k in range(steps):

@@ -284,9 +284,7 @@ def demo(
   if slam:
     from aslam.slam import SlamConfig, WarpSlam
 
-    mapper = WarpSlam(
-      SlamConfig(), sim.num_envs, sim.lidar.angles_np, sim.robot.lidar_pos, sim.cfg.lidar.min_range, sim.cfg.lidar.max_range, device=sim.device
-    )
+    mapper = WarpSlam.from_sim(SlamConfig(), sim)
   run = rollout(sim, steps, WanderConfig(), seed=seed, slam=mapper, policy=policy)
   rate = (steps - 1) / run.seconds if steps > 1 and run.seconds > 0 else float("nan")
   touching = int((run.collisions > 0).sum())

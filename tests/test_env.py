@@ -41,6 +41,38 @@ def test_toy_backend_is_a_protocol_backend(sim):
   assert env.slam.num_envs == N
 
 
+def test_every_backend_is_built_from_the_sim_and_checked(sim):
+  """One construction shape (Backend.from_sim(cfg, sim)) and one protocol for the three backends; the
+  env refuses an object that is not a SlamBackend, naming what is missing."""
+  from aslam.gtsam_backend import GtsamSlam, GtsamSlamConfig
+  from aslam.slam import MapBackend, SlamConfig, WarpSlam
+
+  geo = sim.lidar_geometry
+  warp = WarpSlam.from_sim(SlamConfig(), sim)
+  gt = GtsamSlam.from_sim(GtsamSlamConfig(num_workers=0, min_range=0.5), sim)
+  toy = GroundTruthNoiseSlam.from_sim(ToySlamConfig(), sim)
+  try:
+    for b in (warp, gt, toy):
+      assert isinstance(b, SlamBackend) and b.num_envs == N
+    assert isinstance(warp, MapBackend) and not isinstance(toy, MapBackend)
+    assert (warp.min_range, warp.max_range) == (geo.min_range, geo.max_range) and gt.cfg.min_range == geo.min_range
+    assert gt.n_beams == len(geo.beam_angles) == warp.nbeam and tuple(gt.mount) == geo.mount[:2]
+    mask = torch.zeros(N, dtype=torch.bool)
+    mask[1] = True
+    poses = torch.zeros(N, 3)
+    poses[1] = torch.tensor([0.5, -0.5, 0.3])
+    for b in (warp, gt, toy):
+      b.reset_masked(mask, poses)
+      p, cov = b.step(sim.ranges, torch.zeros(N, 3))
+      assert p.shape == (N, 3) and cov.shape == (N, 3, 3)
+      if b is not toy:  # the toy reports the sim's true pose plus noise, the others start where reset put them
+        assert torch.allclose(p[1, :2].cpu(), poses[1, :2], atol=0.2)
+  finally:
+    gt.close()
+  with pytest.raises(TypeError, match="no aslam.slam.SlamBackend"):
+    ActiveSlamEnv(EnvConfig(sim=sim.cfg, slam="toy"), sim=sim, slam=lambda s: object())
+
+
 def test_observation_shape_and_ranges(sim):
   env = _env(sim, privileged_critic=True)
   obs = env.get_observations()

@@ -21,7 +21,6 @@ import numpy as np
 import torch
 
 from aslam.env import ActiveSlamEnv, EnvConfig
-from aslam.env.env import reset_masked
 from aslam.gtsam_backend.config import PAPER_ODOM_SIGMA, GtsamSlamConfig
 from aslam.sim import SimConfig
 from aslam.uncertainty import UncertaintyConfig, UncertaintySignal, d_optimality
@@ -69,7 +68,7 @@ class _Tap:
     self.fresh[np.asarray(env_ids)] = True
 
   def reset_masked(self, mask, poses):
-    reset_masked(self.inner, mask, poses)
+    self.inner.reset_masked(mask, poses)
     ids = mask.nonzero().squeeze(-1)
     if len(ids):
       for g in self.extras.values():
@@ -121,11 +120,8 @@ def calibrate(cfg: CalibrateConfig) -> str:
   def make(sim):
     from aslam.env.env import make_slam_backend
 
-    angles = sim.lidar.angles_np
-    mount = (float(sim.robot.lidar_pos[0]), float(sim.robot.lidar_pos[1]))
     for name, over in VARIANTS.items():
-      g = GtsamSlamConfig(num_workers=0, min_range=sim.cfg.lidar.min_range, max_range=sim.cfg.lidar.max_range, **over)
-      taps[name] = GtsamSlam(sim.num_envs, beam_angles=angles, mount=mount, cfg=g)
+      taps[name] = GtsamSlam.from_sim(GtsamSlamConfig(num_workers=0, **over), sim)
     return _Tap(make_slam_backend(ecfg, sim), taps)
 
   env = ActiveSlamEnv(ecfg, slam=make)

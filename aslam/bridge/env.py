@@ -28,7 +28,7 @@ from aslam.bridge.config import BridgeConfig
 from aslam.bridge.external import AsyncExternalSlam, PoseFeed, ShardFactory
 from aslam.bridge.schedule import BridgedSignal, BridgeSchedule
 from aslam.env import ActiveSlamEnv, EnvConfig
-from aslam.env.env import make_slam_backend, reset_masked
+from aslam.env.env import make_slam_backend
 from aslam.gtsam_backend.config import GtsamSlamConfig
 from aslam.sim import BatchSim
 from aslam.slam.protocol import SlamBackend
@@ -48,13 +48,12 @@ def gtsam_external(cfg: GtsamSlamConfig | None = None) -> ExternalMaker:
   base = cfg or GtsamSlamConfig()
 
   def make(sim: BatchSim) -> ShardFactory:
-    lc = sim.cfg.lidar
-    g = dataclasses.replace(base, num_workers=1, min_range=float(lc.min_range), max_range=float(lc.max_range))
-    angles = np.asarray(sim.lidar.angles_np, dtype=np.float64)
-    mount = (float(sim.robot.lidar_pos[0]), float(sim.robot.lidar_pos[1]))
+    geo = sim.lidar_geometry
+    g = dataclasses.replace(base, num_workers=1, min_range=geo.min_range, max_range=geo.max_range)
+    angles = np.asarray(geo.beam_angles, dtype=np.float64)
 
     def factory(ids: np.ndarray, feed: PoseFeed) -> SlamBackend:
-      return GtsamSlam(len(ids), beam_angles=angles, mount=mount, cfg=g)
+      return GtsamSlam(len(ids), beam_angles=angles, mount=geo.mount[:2], cfg=g)
 
     return factory
 
@@ -93,7 +92,7 @@ class BridgeSlam:
     self.external.reset(env_ids, poses)
 
   def reset_masked(self, mask: torch.Tensor, poses: torch.Tensor) -> None:
-    reset_masked(self.inner, mask, poses)
+    self.inner.reset_masked(mask, poses)
     self.external.reset_masked(mask, poses)
 
   def step(self, scans: torch.Tensor, odometry: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -35,11 +35,11 @@ from aslam.env.spawn import clearance, lidar_positions, obstacle_segments
 from aslam.env.visited import VisitedCells
 from aslam.reward import REWARD_TERMS, cell_increment, compute_reward
 from aslam.sim import BatchSim, SpawnError
-from aslam.slam.protocol import SlamBackend
-from aslam.slam.toy import GroundTruthNoiseSlam, growing_cov
+from aslam.slam import SlamBackend, WarpSlam
+from aslam.slam.toy import GroundTruthNoiseSlam
 from aslam.uncertainty import UncertaintySignal
 
-__all__ = ["ActiveSlamEnv", "EPISODE_KEYS", "make_slam_backend", "policy_observation", "reset_masked"]
+__all__ = ["ActiveSlamEnv", "EPISODE_KEYS", "make_slam_backend", "policy_observation"]
 
 EPISODE_KEYS = (
   "return",
@@ -63,26 +63,14 @@ SlamFactory = Callable[[BatchSim], SlamBackend]
 
 
 def make_slam_backend(cfg: EnvConfig, sim: BatchSim) -> SlamBackend:
-  """The SLAM backend named by ``cfg.slam`` for ``sim``."""
+  """The SLAM backend named by ``cfg.slam`` for ``sim`` (``Backend.from_sim``)."""
   if cfg.slam == "toy":
-    t = cfg.toy_slam
-    cov = growing_cov(t.sd, t.growth) if t.growth else torch.diag(torch.tensor(t.sd, dtype=torch.float32) ** 2)
-    return GroundTruthNoiseSlam(lambda: sim.pose, cov, seed=sim.cfg.seed + t.seed)
+    return GroundTruthNoiseSlam.from_sim(cfg.toy_slam, sim)
   if cfg.slam == "warp":
-    from aslam.slam import WarpSlam
-
     slam_cfg = cfg.warp_slam
     if sim.layouts is not None and slam_cfg.grid_origin is None:
       slam_cfg = layout_slam_grid(slam_cfg, sim.layouts.bank.half_extent)
-    return WarpSlam(
-      slam_cfg,
-      num_envs=sim.num_envs,
-      beam_angles=sim.lidar.angles_np,
-      lidar_mount=sim.robot.lidar_pos,
-      min_range=sim.cfg.lidar.min_range,
-      max_range=sim.cfg.lidar.max_range,
-      device=sim.device,
-    )
+    return WarpSlam.from_sim(slam_cfg, sim)
   raise ValueError(f"unknown SLAM backend {cfg.slam!r}")
 
 
@@ -110,20 +98,6 @@ def _wrap(a: torch.Tensor) -> torch.Tensor:
   return torch.remainder(a + math.pi, 2.0 * math.pi) - math.pi
 
 
-def reset_masked(obj, mask: torch.Tensor, poses: torch.Tensor) -> None:
-  """Resets the envs of ``obj`` (a BatchSim or a SLAM backend) where ``mask`` (N,) is true to
-  ``poses`` (N, 3), without a host sync where possible.
-
-  ``obj.reset_masked(mask, poses)`` where it exists (BatchSim, WarpSlam, the toy backend: no host
-  sync), else the protocol's ``reset(ids, poses[ids])`` with one host sync for ``nonzero``.
-  """
-  if hasattr(obj, "reset_masked"):
-    obj.reset_masked(mask, poses)
-  else:
-    ids = mask.nonzero().squeeze(-1)
-    obj.reset(ids, poses[ids])
-
-
 class ActiveSlamEnv(VecEnv):
   """The Active-SLAM task for N robots (see the module docstring).
 
@@ -147,6 +121,8 @@ class ActiveSlamEnv(VecEnv):
       self.slam = slam
     else:
       self.slam = slam(self.sim)
+    if not isinstance(self.slam, SlamBackend):
+      raise TypeError(f"{type(self.slam).__name__} is no aslam.slam.SlamBackend (needs num_envs, reset, reset_masked and step)")
     if self.slam.num_envs != n:
       raise ValueError(f"SLAM backend has {self.slam.num_envs} envs, the sim {n}")
     self.uncertainty = UncertaintySignal(cfg.uncertainty, n, dev)
@@ -166,6 +142,8 @@ class ActiveSlamEnv(VecEnv):
     """No step taken since the last reset (the next step takes U_{t-1} = U_t)."""
     self.est_pose = torch.zeros(n, 3, device=dev)
     """SLAM estimate after the last step, before any reset (a reset env holds its spawn pose)."""
+    self.est_cov = torch.zeros(n, 3, 3, device=dev)
+    """The SLAM's covariance of the estimate after the last step (before any reset)."""
     self.true_pose = torch.zeros(n, 3, device=dev)
     """Ground-truth pose after the last step, before any reset."""
     self.command = torch.zeros(n, 2, device=dev)
@@ -234,6 +212,7 @@ class ActiveSlamEnv(VecEnv):
     # SLAM error and statistics (before any reset)
     self.true_pose.copy_(sim.pose)
     self.est_pose.copy_(poses)
+    self.est_cov.copy_(cov)
     err = self.true_pose[:, :2] - self.est_pose[:, :2]
     err2 = err.square().sum(-1)
     self._ep_terms += torch.stack([terms[k] for k in REWARD_TERMS])
@@ -315,9 +294,9 @@ class ActiveSlamEnv(VecEnv):
       poses = self.sim.layouts.sample_spawn()
     elif poses is None:
       poses = self.sample_spawn(self.num_envs)
-    reset_masked(self.sim, mask, poses)
+    self.sim.reset_masked(mask, poses)
     start = self.sim.pose  # the reset poses, yaw wrapped
-    reset_masked(self.slam, mask, start)
+    self.slam.reset_masked(mask, start)
     if self.cfg.uncertainty.mode != "fixed":
       self.uncertainty.reset(mask)
     self.visited.reset(mask, start)

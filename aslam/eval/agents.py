@@ -24,6 +24,7 @@ import warp as wp
 from scipy import ndimage
 
 from aslam.env.config import EnvConfig, action_to_command
+from aslam.slam import MapBackend
 
 __all__ = ["FrontierConfig", "RandomAgent", "FrontierAgent", "PolicyAgent", "make_agent", "wavefront", "wavefront_reference"]
 
@@ -360,7 +361,7 @@ class FrontierAgent:
 
   def reset(self, env) -> None:
     slam = env.slam
-    if not hasattr(slam, "logodds"):
+    if not isinstance(slam, MapBackend):
       raise ValueError("the frontier agent needs a SLAM backend with a log-odds map (the Warp SLAM: --slam warp)")
     cfg = self.cfg
     self.device = env.device
@@ -388,11 +389,11 @@ class FrontierAgent:
     self.last_plan = -(10**9)
     self.replan = True
     self.plan_count = 0
-    ang = torch.as_tensor(env.sim.lidar.angles_np, dtype=torch.float32, device=dev)
-    mount = env.sim.robot.lidar_pos
+    geo = env.sim.lidar_geometry
+    ang = torch.as_tensor(geo.beam_angles, dtype=torch.float32, device=dev)
     self._beam_cos, self._beam_sin = torch.cos(ang), torch.sin(ang)
-    self._mount = (float(mount[0]), float(mount[1]))
-    self._max_range = float(env.sim.cfg.lidar.max_range)
+    self._mount = geo.mount[:2]
+    self._max_range = geo.max_range
     r = 4
     yy, xx = torch.meshgrid(torch.arange(-r, r + 1, device=dev), torch.arange(-r, r + 1, device=dev), indexing="ij")
     self._near_dy, self._near_dx = yy.reshape(-1), xx.reshape(-1)

@@ -34,6 +34,7 @@ from aslam.eval.agents import FrontierConfig, make_agent
 from aslam.eval.metrics import SeenCells, ate_rmse, summarize, visited_cells
 from aslam.eval.raster import FreeSpaceRaster, RasterConfig, scene_raster
 from aslam.scenes.registry import BUILTIN_SCENES, SceneError, resolve_scene
+from aslam.slam import MapBackend
 from aslam.uncertainty import UncertaintyConfig, u_fixed
 
 __all__ = ["EvalOptions", "SceneResult", "eval_env_config", "evaluate_scene", "eval", "METRICS"]
@@ -218,9 +219,9 @@ def evaluate_scene(agent, scene: str, opts: EvalOptions, starts: np.ndarray | No
     starts = spawn_starts(env, n, opts.seed)
   env.reset(poses=torch.as_tensor(starts, dtype=torch.float32, device=dev))
   free_t = torch.as_tensor(raster.free, device=dev)
-  seen = SeenCells(n, raster.shape, raster.origin, raster.resolution, sim.lidar.angles_np, sim.robot.lidar_pos, sim.cfg.lidar.max_range, dev)
+  geo = sim.lidar_geometry
+  seen = SeenCells(n, raster.shape, raster.origin, raster.resolution, geo.beam_angles, geo.mount, geo.max_range, dev)
   ucfg = UncertaintyConfig()
-  cov_of = (lambda: env.slam.cov) if hasattr(env.slam, "cov") else None
 
   gt = torch.zeros(steps + 1, n, 3, device=dev)
   est = torch.zeros(steps + 1, n, 3, device=dev)
@@ -244,7 +245,7 @@ def evaluate_scene(agent, scene: str, opts: EvalOptions, starts: np.ndarray | No
     env.step(_commands_to_actions(cmd, cfg.action))
     rec.step(active)
     gt[t], est[t], alive[t] = env.true_pose, env.est_pose, active
-    u[t] = u_fixed(cov_of(), ucfg.d_min, ucfg.d_max).to(dev) if cov_of else env.u
+    u[t] = u_fixed(env.est_cov, ucfg.d_min, ucfg.d_max)
     contact[t] = (sim.collided > 0) & active
     seen.update(sim.pose, sim.ranges, active)
     active = active & ~env.terminated
@@ -298,11 +299,9 @@ def evaluate_scene(agent, scene: str, opts: EvalOptions, starts: np.ndarray | No
     lag, r = lagged_correlation(e_c, u_c, max_lag=opts.max_lag)
   order = np.lexsort((cells, explored))
   best = int(order[-1])
-  res = env.slam.cfg.resolution if hasattr(env.slam, "logodds") else raster.resolution
-  if hasattr(env.slam, "logodds"):
+  if isinstance(env.slam, MapBackend):
     best_map = env.slam.logodds[best].cpu().numpy().copy()
-    x0, y0 = env.slam.grid_origin
-    extent = (x0, x0 + best_map.shape[1] * res, y0, y0 + best_map.shape[0] * res)
+    extent = env.slam.grid_extent
   else:
     best_map, extent = np.zeros((0, 0), np.float32), raster.extent
   return SceneResult(

@@ -20,6 +20,7 @@ object returned, with the last covariances as priors (their map history is lost)
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import multiprocessing as mp
 import os
@@ -28,12 +29,17 @@ import time
 import weakref
 from dataclasses import dataclass
 from multiprocessing import connection as mp_connection
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 
 from aslam.gtsam_backend.config import GtsamSlamConfig
 from aslam.gtsam_backend.worker import INFO_FIELDS, WorkerCore, worker_main
+from aslam.slam.protocol import reset_by_ids
+
+if TYPE_CHECKING:
+  from aslam.sim import BatchSim
 
 __all__ = ["GtsamSlam", "GtsamSlamConfig", "GtsamWorkerError", "GtsamTimeout", "default_beam_angles", "LIDAR_MOUNT"]
 
@@ -151,6 +157,13 @@ class GtsamSlam:
     self.last_info: dict[str, np.ndarray] = {f: np.zeros(num_envs) for f in INFO_FIELDS}
     self._finalizer = weakref.finalize(self, _shutdown, self._workers)
     self._start([w.index for w in self._workers])
+
+  @classmethod
+  def from_sim(cls, cfg: GtsamSlamConfig, sim: BatchSim) -> GtsamSlam:
+    """A GtsamSlam for every env of ``sim``: its beam angles, lidar mount and range limits (those of ``cfg`` are replaced)."""
+    g = sim.lidar_geometry
+    cfg = dataclasses.replace(cfg, min_range=g.min_range, max_range=g.max_range)
+    return cls(sim.num_envs, beam_angles=np.asarray(g.beam_angles, dtype=np.float64), mount=g.mount[:2], cfg=cfg)
 
   # --- workers ---------------------------------------------------------------------------------
 
@@ -313,6 +326,10 @@ class GtsamSlam:
     self._call(requests, timeout, "reset")
     self._last_poses[ids] = p
     self._last_covs[ids] = self._prior_cov
+
+  def reset_masked(self, mask: torch.Tensor, poses: torch.Tensor) -> None:
+    """``reset`` for the envs where ``mask`` (N,) is true (the protocol's masked reset; one host sync)."""
+    reset_by_ids(self, mask, poses)
 
   def step(self, scans: torch.Tensor, odometry: torch.Tensor, timeout: float | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """One control step for every env: ``scans`` (N, n_beams), ``odometry`` (N, 3) body-frame

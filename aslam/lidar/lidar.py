@@ -27,7 +27,22 @@ import warp as wp
 
 from aslam.lidar.scene_mesh import static_scene_triangles
 
-__all__ = ["LidarConfig", "Lidar", "hash_seed"]
+__all__ = ["LidarConfig", "LidarGeometry", "Lidar", "hash_seed"]
+
+
+@dataclass(frozen=True, eq=False)
+class LidarGeometry:
+  """What a consumer of the scans needs to know about the lidar (SLAM backends, seen-cell tracing,
+  plots): ``BatchSim.lidar_geometry`` holds the sim's."""
+
+  beam_angles: np.ndarray
+  """(n_beams,) float32 beam angles from the heading (rad), negative to the right."""
+  mount: tuple[float, float, float]
+  """Lidar position (x, y, z) in the robot frame (m)."""
+  min_range: float
+  """Readings below this read min_range (m)."""
+  max_range: float
+  """A beam without a return reads max_range (m)."""
 
 
 @dataclass(frozen=True)

@@ -9,6 +9,7 @@ is written in place (the data pointers never change).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Annotated
 
@@ -18,7 +19,7 @@ import torch
 import tyro
 import warp as wp
 
-from aslam.lidar import Lidar, LidarConfig
+from aslam.lidar import Lidar, LidarConfig, LidarGeometry
 from aslam.scenes.registry import compose_scene
 from aslam.sim import kernels as K
 from aslam.sim import layouts as L
@@ -158,6 +159,22 @@ class BatchSim(GraphRunner):
     bank.spawn = L.spawn_pools(bank.layouts, cfg.layouts.spawn_per_layout, clearance, self.robot.lidar_pos, seed=cfg.seed)
     self.spawn_poses_np = bank.spawn[0]
     return bank, (slot_geom, off_pos, off_rot)
+
+  def timing_stages(self) -> dict[str, Callable[[], None]]:
+    """The launch sequences of one ``step``, by name, for ``aslam bench`` to time (each as its own graph):
+    'physics' (command kernel, substeps, contact check, read-out), 'lidar' (the scan), 'sim step' (both).
+    Each replays on the current state with the last command."""
+    return {
+      "physics": self._step_physics,
+      "lidar": lambda: self.lidar.scan(self.d.qpos, self._ones, self._counter),
+      "sim step": self._step_impl,
+    }
+
+  @property
+  def lidar_geometry(self) -> LidarGeometry:
+    """Beam angles, mount and range limits of this sim's lidar (what SLAM backends are built from)."""
+    lc = self.cfg.lidar
+    return LidarGeometry(self.lidar.angles_np, tuple(float(v) for v in self.robot.lidar_pos), float(lc.min_range), float(lc.max_range))
 
   def _alloc(self) -> None:
     n, dev = self.num_envs, self.device

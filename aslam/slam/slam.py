@@ -25,7 +25,9 @@ Every array is allocated once; on CUDA the step is one captured graph.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -34,7 +36,10 @@ import warp as wp
 from aslam.slam import grid as G
 from aslam.slam import matching as M
 from aslam.slam import window as W
-from aslam.warp_util import PER_ENV_BLOCK_DIM, GraphRunner, torch_device
+from aslam.warp_util import PER_ENV_BLOCK_DIM, GraphRunner, default_device, torch_device
+
+if TYPE_CHECKING:
+  from aslam.sim import BatchSim
 
 __all__ = ["SlamConfig", "WarpSlam"]
 
@@ -260,8 +265,6 @@ class WarpSlam(GraphRunner):
     if cfg.coarse_lookup not in ("bilinear", "nearest"):
       raise ValueError(f"SLAM coarse_lookup must be 'bilinear' or 'nearest', got {cfg.coarse_lookup!r}")
     wp.init()
-    from aslam.warp_util import default_device
-
     self.cfg = cfg
     self.num_envs = n = num_envs
     self.device = device or default_device()
@@ -478,7 +481,43 @@ class WarpSlam(GraphRunner):
     wp.launch(G.clear_map_kernel, dim=(self.num_envs, h), inputs=[self._reset_mask], outputs=[self._logodds])
     self._outputs()
 
+  @classmethod
+  def from_sim(cls, cfg: SlamConfig, sim: BatchSim) -> WarpSlam:
+    """A WarpSlam for every env of ``sim``, with its lidar geometry, on its device."""
+    g = sim.lidar_geometry
+    return cls(cfg, sim.num_envs, g.beam_angles, g.mount, g.min_range, g.max_range, device=sim.device)
+
   # --- public API ---------------------------------------------------------------------------
+
+  def timing_stages(self, scans: torch.Tensor, odometry: torch.Tensor) -> dict[str, Callable[[], None]]:
+    """The launch sequences of one ``step`` on these inputs, by name, for ``aslam bench`` to time (each as
+    its own graph): advance, match, gauss-newton, covariance, map update and the whole 'slam step'."""
+    self._ranges_t.copy_(torch.as_tensor(scans, device=self.torch_device))
+    self._odom_t.copy_(torch.as_tensor(odometry, device=self.torch_device))
+    gn = self.cfg.gn_iterations
+
+    def gauss_newton() -> None:
+      for _ in range(gn):
+        self._linearize()
+        self._solve(self.cfg.damping, True)
+
+    def covariance() -> None:
+      self._linearize()
+      self._solve(0.0, False)
+
+    return {
+      "advance": self._advance,
+      "match": self._match,
+      "gauss-newton": gauss_newton,
+      "covariance": covariance,
+      "map update": self._integrate,
+      "slam step": self._step_impl,
+    }
+
+  @property
+  def resolution(self) -> float:
+    """Grid cell size (m)."""
+    return float(self.cfg.resolution)
 
   def reset(self, env_ids: torch.Tensor, poses: torch.Tensor) -> None:
     """Starts envs ``env_ids`` at known ``poses`` (k, 3): empty map, one-pose window."""

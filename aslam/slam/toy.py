@@ -23,8 +23,12 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import torch
+
+if TYPE_CHECKING:
+  from aslam.sim import BatchSim
 
 __all__ = ["ToySlamConfig", "GroundTruthNoiseSlam", "se2_exp", "se2_compose", "growing_cov"]
 
@@ -111,6 +115,12 @@ class GroundTruthNoiseSlam:
     self.reset_count = torch.zeros(n, dtype=torch.int64, device=dev)
     self._gen = torch.Generator(device=dev)
     self._gen.manual_seed(int(seed))
+
+  @classmethod
+  def from_sim(cls, cfg: ToySlamConfig, sim: BatchSim) -> GroundTruthNoiseSlam:
+    """The toy for every env of ``sim``: its true poses plus ``cfg``'s noise, seeded with the sim's seed + ``cfg.seed``."""
+    cov = growing_cov(cfg.sd, cfg.growth) if cfg.growth else torch.diag(torch.tensor(cfg.sd, dtype=torch.float32) ** 2)
+    return cls(lambda: sim.pose, cov, seed=sim.cfg.seed + cfg.seed)
 
   def _current_cov(self) -> torch.Tensor:
     if self._fixed is not None:

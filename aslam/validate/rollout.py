@@ -93,11 +93,11 @@ def run_rollout(
   objs: dict[str, object] = {}
   for name, cfg in backends.items():
     if isinstance(cfg, SlamConfig):
-      objs[name] = WarpSlam(cfg, n, sim.lidar.angles_np, sim.robot.lidar_pos, device="cpu")
+      objs[name] = WarpSlam.from_sim(cfg, sim)
     elif isinstance(cfg, GtsamSlamConfig):
       from aslam.gtsam_backend import GtsamSlam
 
-      objs[name] = GtsamSlam(n, beam_angles=sim.lidar.angles_np.astype(np.float64), mount=tuple(sim.robot.lidar_pos[:2]), cfg=cfg)
+      objs[name] = GtsamSlam.from_sim(cfg, sim)
     else:
       raise TypeError(f"backend {name!r}: expected SlamConfig or GtsamSlamConfig, got {type(cfg).__name__}")
   start = sim.pose.clone()

@@ -97,9 +97,10 @@ class EpisodeNormalizer:
 
   def __call__(self, cov: torch.Tensor) -> torch.Tensor:
     ld = 3.0 * log_d_optimality(cov).to(self.lo.dtype)  # log det
-    self.lo = torch.minimum(self.lo, ld)
+    # in place: the tensors keep their storage (a captured CUDA graph of the env step reads them)
+    self.lo.copy_(torch.minimum(self.lo, ld))
     decayed = self.hi - self.decay * (self.hi - self.lo)
-    self.hi = torch.maximum(torch.where(torch.isfinite(self.hi), decayed, ld), ld)
+    self.hi.copy_(torch.maximum(torch.where(torch.isfinite(self.hi), decayed, ld), ld))
     span = (self.hi - self.lo).clamp_min(1e-6)
     return ((ld - self.lo) / span).clamp(0.0, 1.0)
 

@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 
 import torch
 import warp as wp
 
-__all__ = ["GraphRunner", "default_device", "default_num_envs", "torch_device", "PER_ENV_BLOCK_DIM"]
+__all__ = ["GraphRunner", "default_device", "default_num_envs", "torch_device", "PER_ENV_BLOCK_DIM", "enclosing_capture", "launch_stream"]
+
+_ENCLOSING: dict[int, wp.Stream] = {}
+"""CUDA device ordinal -> the Warp stream of an enclosing torch graph capture (``enclosing_capture``)."""
 
 PER_ENV_BLOCK_DIM = 64
 """CUDA threads per block for one-thread-per-env kernels. They are latency bound; Warp's default
@@ -32,6 +36,33 @@ def torch_device(device: str) -> torch.device:
   return torch.device("cuda", d.ordinal) if d.is_cuda else torch.device("cpu")
 
 
+@contextmanager
+def enclosing_capture(device: torch.device) -> Iterator[None]:
+  """Inside a torch CUDA graph capture (``torch.cuda.graph``): tells Warp about the capture on the
+  current torch stream (``wp.capture_begin(external=True)``), so that Warp work launched in the block
+  is recorded into the torch graph: ``GraphRunner._run`` records its stages' launches instead of
+  launching their own graphs, and capture-aware code (MJWarp's ``capture_while`` solver loop) adds
+  conditional nodes instead of reading a flag on the host. The Warp graph object is kept on
+  ``enclosing_capture.graphs`` (it owns the capture's Warp allocations)."""
+  stream = wp.stream_from_torch(torch.cuda.current_stream(device))
+  wp.capture_begin(stream=stream, external=True)
+  _ENCLOSING[stream.device.ordinal] = stream
+  try:
+    yield
+  finally:
+    del _ENCLOSING[stream.device.ordinal]
+    enclosing_capture.graphs.append(wp.capture_end(stream=stream))
+
+
+enclosing_capture.graphs = []  # type: ignore[attr-defined]
+
+
+def launch_stream(wp_device) -> wp.Stream:
+  """The Warp stream for launches on ``wp_device`` (CUDA): the enclosing capture's, else the current torch stream."""
+  s = _ENCLOSING.get(wp_device.ordinal)
+  return s if s is not None else wp.stream_from_torch(torch.cuda.current_stream(torch.device("cuda", wp_device.ordinal)))
+
+
 class GraphRunner:
   """Base of the batched stages (BatchSim, WarpSlam): runs a launch sequence as its captured CUDA
   graph on the caller's current torch stream (so torch ops before and after are ordered with
@@ -46,7 +77,11 @@ class GraphRunner:
   torch_device: torch.device
 
   def _run(self, graph, impl: Callable[[], None]) -> None:
-    if graph is not None:
+    enclosing = _ENCLOSING.get(self.wp_device.ordinal) if self.wp_device.is_cuda else None
+    if enclosing is not None:  # recorded into an enclosing capture (aslam.env.graph)
+      with wp.ScopedDevice(self.device), wp.ScopedStream(enclosing):
+        impl()
+    elif graph is not None:
       wp.capture_launch(graph, stream=wp.stream_from_torch(torch.cuda.current_stream(self.torch_device)))
     elif self.wp_device.is_cuda:
       with wp.ScopedDevice(self.device), wp.ScopedStream(wp.stream_from_torch(torch.cuda.current_stream(self.torch_device))):

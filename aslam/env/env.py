@@ -178,13 +178,17 @@ class ActiveSlamEnv(VecEnv):
       self._obs = self._observe()
     return self._obs
 
-  def step(self, actions: torch.Tensor) -> tuple[TensorDict, torch.Tensor, torch.Tensor, dict]:
-    """One control step for all envs; returns (obs, rewards (N,), dones (N,) long, extras)."""
+  def step(self, actions: torch.Tensor, check_sim: bool = True) -> tuple[TensorDict, torch.Tensor, torch.Tensor, dict]:
+    """One control step for all envs; returns (obs, rewards (N,), dones (N,) long, extras).
+
+    Every persistent tensor is updated in place and nothing reads the device from the host, so
+    the step can be captured as a CUDA graph (``aslam.env.graph``); ``check_sim`` False leaves out
+    the sim's periodic overflow check (a host readback) for that."""
     cfg, rc, sim = self.cfg, self.cfg.reward, self.sim
     prof = self.stage_times is not None
     t = self._tick(None, 0.0) if prof else 0.0
     self.command.copy_(action_to_command(actions.to(self.device, torch.float32), cfg.action))
-    sim.step(self.command)
+    sim.step(self.command, check=check_sim)
     if prof:
       t = self._tick("sim", t)
     poses, cov = self.slam.step(sim.ranges, sim.odom)

@@ -27,7 +27,7 @@ from __future__ import annotations
 import torch
 import warp as wp
 
-from aslam.warp_util import PER_ENV_BLOCK_DIM
+from aslam.warp_util import PER_ENV_BLOCK_DIM, launch_stream
 
 __all__ = ["VisitedCells"]
 
@@ -248,7 +248,7 @@ class VisitedCells:
   def _launch(self, kernel, dim, inputs, outputs) -> None:
     # one thread per env walks a hash chain (latency bound): the small per-env block size
     if self._wp_device.is_cuda:
-      stream = wp.stream_from_torch(torch.cuda.current_stream(self.device))
+      stream = launch_stream(self._wp_device)
       wp.launch(kernel, dim=dim, inputs=inputs, outputs=outputs, device=self._wp_device, stream=stream, block_dim=PER_ENV_BLOCK_DIM)
     else:
       wp.launch(kernel, dim=dim, inputs=inputs, outputs=outputs, device=self._wp_device)

@@ -19,7 +19,7 @@ import tyro
 from aslam.env.config import EnvConfig
 from aslam.sim import SimConfig, default_device, default_num_envs
 
-__all__ = ["PolicyConfig", "PPOConfig", "RunConfig", "TrainConfig", "train_config", "resolve", "rsl_rl_cfg", "to_dict", "from_dict"]
+__all__ = ["PolicyConfig", "PPOConfig", "FastConfig", "RunConfig", "TrainConfig", "train_config", "resolve", "rsl_rl_cfg", "to_dict", "from_dict"]
 
 
 @dataclass(frozen=True)
@@ -70,6 +70,40 @@ class PPOConfig:
   """Clipped value loss as in PPO2."""
   normalize_advantage_per_mini_batch: bool = False
   """Normalize advantages per mini-batch instead of over the whole rollout."""
+
+
+@dataclass(frozen=True)
+class FastConfig:
+  """Throughput variants of the learner and the rollout (issue 19, ``aslam.rl.fast``). Each computes
+  the same PPO (same loss, epochs, mini-batches and samples); the ones marked exact give the same
+  parameters as the default path on the CPU (tests/test_fast.py), the precision ones do not."""
+
+  graph_policy: bool = False
+  """Exact. The rollout's action sampling and transition storage (rsl-rl's act + process_env_step)
+  as two replayed CUDA graphs writing the rollout storage at a device-side step index (no
+  per-step Python tensor bookkeeping); eager on the CPU."""
+  graph_env: bool = False
+  """Exact. ``env.step`` (sim + SLAM + U / reward + resets + observation) captured as one CUDA graph
+  (``aslam.env.graph.GraphedEnvStep``); the sim's overflow check runs between replays."""
+  sync_free_update: bool = False
+  """Exact. The PPO update without a host sync per mini-batch: trajectories are padded and unpadded
+  by index (one sync per update for the trajectory counts instead of boolean masks per
+  mini-batch) and the logged losses are summed on the device."""
+  packed_gru: bool = False
+  """Exact up to rounding (needs sync_free_update). The recurrent mini-batches run the GRU on packed
+  sequences (cuDNN skips the padding) instead of padded ones."""
+  tf32: bool = False
+  """Precision. TF32 tensor-core matmuls and cuDNN for the float32 learner (10-bit mantissa products)."""
+  bf16: bool = False
+  """Precision. rsl-rl's mixed precision: the update's forward pass and loss under bfloat16 autocast."""
+  compile: str = ""
+  """torch.compile mode for actor and critic ('' off; 'default' or 'max-autotune-no-cudagraphs')."""
+
+  def __post_init__(self) -> None:
+    if self.packed_gru and not self.sync_free_update:
+      raise ValueError("fast.packed_gru needs fast.sync_free_update (the packed GRU runs in aslam's mini-batch generator)")
+    if self.compile and (self.graph_policy or self.compile not in ("default", "max-autotune-no-cudagraphs")):
+      raise ValueError(f"fast.compile={self.compile!r}: use 'default' or 'max-autotune-no-cudagraphs', and not with fast.graph_policy")
 
 
 @dataclass(frozen=True)
@@ -133,6 +167,8 @@ class TrainConfig:
   """Actor-critic architecture."""
   ppo: PPOConfig = field(default_factory=PPOConfig)
   """PPO hyper-parameters."""
+  fast: FastConfig = field(default_factory=FastConfig)
+  """Throughput variants (all off: rsl-rl's PPO as is)."""
 
   @property
   def scene(self) -> str:
@@ -216,7 +252,14 @@ def rsl_rl_cfg(cfg: TrainConfig, privileged: bool) -> dict[str, Any]:
     "distribution_cfg": {"class_name": "GaussianDistribution", "init_std": p.init_std, "std_type": "scalar"},
   }
   critic = {"class_name": rnn_class, **common, **rnn} if p.critic_recurrent else {"class_name": "MLPModel", **common}
+  f = cfg.fast
+  algorithm: dict[str, Any] = {"class_name": "PPO"}
+  if f.sync_free_update or f.graph_policy:
+    algorithm = {"class_name": "aslam.rl.fast:FastPPO", "sync_free_update": f.sync_free_update, "packed_gru": f.packed_gru}
+  if f.bf16:
+    algorithm["use_mixed_precision"] = True
   return {
+    "torch_compile_mode": f.compile or None,
     "num_steps_per_env": run.steps_per_env,
     "save_interval": run.save_interval,
     "obs_groups": {"actor": ["policy"], "critic": ["policy", "privileged"] if privileged else ["policy"]},
@@ -224,7 +267,7 @@ def rsl_rl_cfg(cfg: TrainConfig, privileged: bool) -> dict[str, Any]:
     "logger": "tensorboard",
     "run_name": run.run_name,
     "algorithm": {
-      "class_name": "PPO",
+      **algorithm,
       "learning_rate": o.learning_rate,
       "schedule": o.schedule,
       "desired_kl": o.desired_kl,

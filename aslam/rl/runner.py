@@ -99,12 +99,26 @@ class AslamRunner(OnPolicyRunner):
     device: torch device of the learner.
     infos: stored in every checkpoint (the resolved configuration, observation sizes).
     progress: called with each iteration's progress line (default: print).
+    fast: the rollout's throughput variants (``TrainConfig.fast``: graph_policy, graph_env).
   """
 
   def __init__(
-    self, env, train_cfg: dict, log_dir: str | None = None, device: str = "cpu", infos: dict | None = None, progress: Callable[[str], None] = print
+    self,
+    env,
+    train_cfg: dict,
+    log_dir: str | None = None,
+    device: str = "cpu",
+    infos: dict | None = None,
+    progress: Callable[[str], None] = print,
+    fast=None,
   ):
     super().__init__(env, train_cfg, log_dir=log_dir, device=device)
+    from aslam.rl.config import FastConfig
+
+    self.fast: FastConfig = fast or FastConfig()
+    """Throughput variants (``aslam.rl.fast``); the learner's are in the algorithm already."""
+    self._policy_step = None
+    self._env_step = None
     self.infos = infos or {}
     self.progress = progress
     self.last_stats: dict[str, float] = {}
@@ -179,18 +193,27 @@ class AslamRunner(OnPolicyRunner):
       log_keys: list[str] = []
       with torch.inference_mode():
         rew_sum = torch.zeros((), device=self.device)
+        ps = self._rollout_policy(obs)
+        env_step = self._rollout_env()
+        if ps is not None:
+          ps.begin()
         for _ in range(steps):
           ta = time.perf_counter()
-          actions = alg.act(obs)
+          actions = alg.act(obs) if ps is None else ps.act(obs)
           if profile:
             _sync(self.device)
           tb = time.perf_counter()
-          obs, rewards, dones, extras = env.step(actions.to(env.device))
+          obs, rewards, dones, extras = env_step(actions.to(env.device))
           if profile:
             _sync(self.device)
           tc = time.perf_counter()
           obs, rewards, dones = obs.to(self.device), rewards.to(self.device), dones.to(self.device)
-          alg.process_env_step(obs, rewards, dones, extras)
+          if ps is None and self._env_step is not None:
+            obs = obs.clone()  # rsl-rl's act keeps a reference; the graph's output is overwritten next step
+          if ps is None:
+            alg.process_env_step(obs, rewards, dones, extras)
+          else:
+            ps.process(rewards, dones, extras["time_outs"].to(self.device))
           rew_sum += rewards.mean()
           log = extras.get("log")
           if log:
@@ -203,12 +226,16 @@ class AslamRunner(OnPolicyRunner):
             td = time.perf_counter()
             self.timings["policy"] += (tb - ta) + (td - tc)
             self.timings["env"] += tc - tb
+        if ps is not None:
+          ps.end()
         alg.compute_returns(obs)
       if cfg.get("check_for_nan", True):
         self._check_rollout()
       _sync(self.device)
       t1 = time.perf_counter()
       loss_dict = alg.update()
+      if ps is not None:
+        ps.after_update()
       _sync(self.device)
       t2 = time.perf_counter()
       if profile:
@@ -239,6 +266,26 @@ class AslamRunner(OnPolicyRunner):
       if saved_at != self.current_learning_iteration:
         self.save(os.path.join(self.logger.log_dir, f"model_{self.current_learning_iteration}.pt"))
       writer.flush()
+
+  def _rollout_policy(self, obs):
+    """The graphed policy step (``fast.graph_policy``), built on first use; None: rsl-rl's act."""
+    if not self.fast.graph_policy:
+      return None
+    if self._policy_step is None:
+      from aslam.rl.fast import PolicyStep
+
+      self._policy_step = PolicyStep(self.alg, obs)
+    return self._policy_step
+
+  def _rollout_env(self):
+    """``env.step``, or its captured graph (``fast.graph_env``, built on first use)."""
+    if not self.fast.graph_env:
+      return self.env.step
+    if self._env_step is None:
+      from aslam.env.graph import GraphedEnvStep
+
+      self._env_step = GraphedEnvStep(self.env)
+    return self._env_step.step
 
   def _should_stop(self, loop_start: float, done: int, limit_s: float | None, signalled: bool) -> bool:
     """A stop signal arrived, or one more iteration (at the mean duration so far) would end past ``limit_s``."""

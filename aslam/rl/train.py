@@ -41,8 +41,18 @@ def build(cfg: TrainConfig, log_dir: str | Path | None = None, progress=print) -
   ppo_cfg = rsl_rl_cfg(cfg, privileged=env.privileged_dim > 0)
   if ppo_cfg["algorithm"]["num_mini_batches"] < cfg.ppo.num_mini_batches:
     progress(f"note: {cfg.ppo.num_mini_batches} mini-batches need as many envs; using {ppo_cfg['algorithm']['num_mini_batches']}")
+  if cfg.fast.tf32:
+    from aslam.rl.fast import set_tf32
+
+    set_tf32(True)
   runner = AslamRunner(
-    env, ppo_cfg, log_dir=None if log_dir is None else str(log_dir), device=str(env.device), infos=checkpoint_infos(cfg, env), progress=progress
+    env,
+    ppo_cfg,
+    log_dir=None if log_dir is None else str(log_dir),
+    device=str(env.device),
+    infos=checkpoint_infos(cfg, env),
+    progress=progress,
+    fast=cfg.fast,
   )
   return env, runner
 

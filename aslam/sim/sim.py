@@ -296,9 +296,10 @@ class BatchSim(GraphRunner):
 
   # --- public API ---------------------------------------------------------------------------
 
-  def step(self, v: torch.Tensor | float, w: torch.Tensor | float | None = None) -> None:
+  def step(self, v: torch.Tensor | float, w: torch.Tensor | float | None = None, check: bool = True) -> None:
     """Advances one control step. ``v`` and ``w`` are (N,) tensors (or scalars), or ``v`` is
-    an (N, 2) tensor of [v, w]. Non-finite commands are replaced by a stop."""
+    an (N, 2) tensor of [v, w]. Non-finite commands are replaced by a stop. ``check`` False skips
+    the periodic overflow check (a host readback; a captured step runs ``check()`` itself)."""
     if w is None:
       cmd = torch.as_tensor(v, device=self.torch_device)
       if cmd.shape != (self.num_envs, 2):
@@ -309,7 +310,7 @@ class BatchSim(GraphRunner):
       self._cmd_t[:, 1].copy_(torch.as_tensor(w, dtype=torch.float32, device=self.torch_device).expand(self.num_envs))
     self._run(self._step_graph, self._step_impl)
     self._steps_since_check += 1
-    if self._steps_since_check >= self.cfg.overflow_check_every:
+    if check and self._steps_since_check >= self.cfg.overflow_check_every:
       self.check()
 
   def sample_spawn(self, count: int) -> torch.Tensor:

@@ -47,9 +47,8 @@ class GraphedEnvStep:
   def _capture(self) -> None:
     env = self.env
     g = torch.cuda.CUDAGraph()
-    gens = [
-      gen for gen in (getattr(env, "_gen", None), getattr(env.sim, "_gen", None), getattr(env.slam, "_gen", None)) if isinstance(gen, torch.Generator)
-    ]
+    owners = (env, env.sim, env.slam, getattr(env.sim, "layouts", None))
+    gens = [gen for gen in (getattr(o, "_gen", None) for o in owners) if isinstance(gen, torch.Generator)]
     for gen in gens:
       if gen.device.type == "cuda":
         g.register_generator_state(gen)

@@ -81,8 +81,12 @@ def bench_sim(sizes, scene: str, device: str, variants: list[str], reps: int) ->
   from aslam.lidar import LidarConfig
   from aslam.sim import SimConfig
 
+  from aslam.sim.layouts import LayoutPoolConfig
+
   presets = {
     "5 substeps, mesh lidar": {"substeps": 5},
+    # a different procedural layout per world (256-layout training bank, difficulty 0..1), pool lidar
+    "2 substeps, per-world layouts": {"substeps": 2, "scene": "procedural", "layouts": LayoutPoolConfig(count=256)},
     "2 substeps, mesh lidar": {"substeps": 2},
     "5 substeps, mjwarp rays + bvh": {"substeps": 5, "lidar": LidarConfig(backend="mjwarp", mjwarp_bvh=True)},
     "5 substeps, mjwarp rays, no bvh": {"substeps": 5, "lidar": LidarConfig(backend="mjwarp", mjwarp_bvh=False)},
@@ -240,7 +244,13 @@ def bench(
   results = {"device": name, "date": time.strftime("%Y-%m-%d")}
   if what in ("sim", "all"):
     rows = bench_sim(sizes, scene, device, list(sim_variants), reps)
-    _print_table(f"simulator ({scene})", rows)
+    _print_table(f"simulator ({scene}; per-world layout variants: procedural)", rows)
+    base, per = "2 substeps, mesh lidar", "2 substeps, per-world layouts"
+    for n in sizes:
+      a = [r for r in rows if r.n == n and r.variant == base and r.stage == "sim step"]
+      b = [r for r in rows if r.n == n and r.variant == per and r.stage == "sim step"]
+      if a and b:
+        print(f"per-world layouts / single scene ({scene}) sim-step throughput at N={n}: {b[0].steps_per_s / a[0].steps_per_s:.1%} (target >= 70 %)")
     results["sim"] = [r.__dict__ for r in rows]
   if what in ("slam", "all"):
     rows = bench_slam(sizes, scene, device, reps, variants=slam_variants)

@@ -80,7 +80,6 @@ def _drive(sim, k: int) -> None:
 def bench_sim(sizes, scene: str, device: str, variants: list[str], reps: int) -> list[_Row]:
   from aslam.lidar import LidarConfig
   from aslam.sim import SimConfig
-
   from aslam.sim.layouts import LayoutPoolConfig
 
   presets = {

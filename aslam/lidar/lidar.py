@@ -108,7 +108,7 @@ def _reading(hit: bool, d: float, rng: wp.uint32, noise_sd: float, resolution: f
 def _scan_mesh(
   # Model:
   mesh: wp.uint64,
-  angles: wp.array[float],
+  angles: wp.array2d[float],
   mount: wp.vec3,
   qadr: wp.vec3i,
   noise_sd: float,
@@ -127,14 +127,19 @@ def _scan_mesh(
   w, b = wp.tid()
   if mask_in[w] == 0:
     return
-  origin, direction = beam_ray(qpos_in, w, qadr, mount, angles[b])
-  q = wp.mesh_query_ray(mesh, origin, direction, rmax * 2.0)
+  # angles (1, B) shared, or (N, B) per world (randomized sensors); NaN: outside the field of view
+  a = angles[w % angles.shape[0], b]
+  hit = False
   d = float(-1.0)
-  if q.result:
-    d = q.t
+  if wp.isfinite(a):
+    origin, direction = beam_ray(qpos_in, w, qadr, mount, a)
+    q = wp.mesh_query_ray(mesh, origin, direction, rmax * 2.0)
+    if q.result:
+      d = q.t
+      hit = True
   true_out[w, b] = d
-  rng = wp.rand_init(hash_seed(seed, w), counter_in[w] * angles.shape[0] + b)
-  ranges_out[w, b] = _reading(q.result, d, rng, noise_sd, resolution, rmin, rmax)
+  rng = wp.rand_init(hash_seed(seed, w), counter_in[w] * angles.shape[1] + b)
+  ranges_out[w, b] = _reading(hit, d, rng, noise_sd, resolution, rmin, rmax)
 
 
 @wp.kernel
@@ -222,6 +227,9 @@ class Lidar:
     ang = -cfg.fov / 2 + np.arange(cfg.n_beams) * cfg.fov / (cfg.n_beams - 1)
     self.angles_np = ang.astype(np.float32)
     self.angles = wp.array(self.angles_np, dtype=float, device=device)
+    self.angle_table = wp.array(self.angles_np[None], dtype=float, device=device)
+    """(1, B) the nominal beam angles, or (N, B) per world: the angle each beam is cast at (NaN: no
+    return); aslam.sim.randomize sets a per-world table for randomized beam counts and fields of view."""
     self.true_dist = wp.zeros((nworld, cfg.n_beams), dtype=float, device=device)
     self.ranges = wp.full((nworld, cfg.n_beams), cfg.max_range, dtype=float, device=device)
     self.min_range = wp.full(nworld, cfg.max_range, dtype=float, device=device)
@@ -264,7 +272,7 @@ class Lidar:
         dim=dim,
         inputs=[
           self.mesh.id,
-          self.angles,
+          self.angle_table,
           self.mount,
           self.qadr,
           cfg.noise_sd,

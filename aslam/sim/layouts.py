@@ -650,7 +650,7 @@ def _scan_pool(
   # Model:
   group_start: wp.array[int],
   group_kind: wp.array[int],
-  angles: wp.array[float],
+  angles: wp.array2d[float],
   mount: wp.vec3,
   qadr: wp.vec3i,
   noise_sd: float,
@@ -671,13 +671,18 @@ def _scan_pool(
   w, b = wp.tid()
   if mask_in[w] == 0:
     return
-  origin, direction = beam_ray(qpos_in, w, qadr, mount, angles[b])
+  a = angles[w % angles.shape[0], b]
+  limit = 2.0 * rmax
+  best = limit
+  if not wp.isfinite(a):  # outside a randomized field of view: no return
+    true_out[w, b] = -1.0
+    ranges_out[w, b] = rmax
+    return
+  origin, direction = beam_ray(qpos_in, w, qadr, mount, a)
   ox = origin[0]
   oy = origin[1]
   dx = direction[0]
   dy = direction[1]
-  limit = 2.0 * rmax
-  best = limit
   for gi in range(group_start.shape[0]):
     s0 = group_start[gi]
     kind = group_kind[gi]
@@ -697,7 +702,7 @@ def _scan_pool(
   if hit:
     d = best
   true_out[w, b] = d
-  rng = wp.rand_init(hash_seed(seed, w), counter_in[w] * angles.shape[0] + b)
+  rng = wp.rand_init(hash_seed(seed, w), counter_in[w] * angles.shape[1] + b)
   ranges_out[w, b] = _reading(hit, d, rng, noise_sd, resolution, rmin, rmax)
 
 
@@ -731,6 +736,8 @@ class PoolLidar:
     ang = -cfg.fov / 2 + np.arange(cfg.n_beams) * cfg.fov / (cfg.n_beams - 1)
     self.angles_np = ang.astype(np.float32)
     self.angles = wp.array(self.angles_np, dtype=float, device=device)
+    self.angle_table = wp.array(self.angles_np[None], dtype=float, device=device)
+    """(1, B) nominal beam angles or (N, B) per world (see aslam.lidar.Lidar.angle_table)."""
     self.true_dist = wp.zeros((nworld, cfg.n_beams), dtype=float, device=device)
     self.ranges = wp.full((nworld, cfg.n_beams), cfg.max_range, dtype=float, device=device)
     self.min_range = wp.full(nworld, cfg.max_range, dtype=float, device=device)
@@ -743,7 +750,7 @@ class PoolLidar:
       inputs=[
         L.group_start,
         L.group_kind,
-        self.angles,
+        self.angle_table,
         self.mount,
         self.qadr,
         cfg.noise_sd,

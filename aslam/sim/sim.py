@@ -24,6 +24,7 @@ from aslam.scenes.registry import compose_scene
 from aslam.sim import kernels as K
 from aslam.sim import layouts as L
 from aslam.sim.layouts import LayoutPoolConfig, is_procedural
+from aslam.sim.randomize import RandomizationConfig, Randomizer
 from aslam.sim.spawn import spawn_candidates
 from aslam.warp_util import GraphRunner, default_device, default_num_envs, torch_device
 
@@ -80,6 +81,8 @@ class SimConfig:
   """On CUDA, capture step and reset as CUDA graphs."""
   layouts: LayoutPoolConfig = field(default_factory=LayoutPoolConfig)
   """The layout bank of a 'procedural' scene (ignored for other scenes)."""
+  randomize: RandomizationConfig = field(default_factory=RandomizationConfig)
+  """Per-world domain randomization drawn at each reset (aslam.sim.randomize); all off by default."""
 
 
 class BatchSim(GraphRunner):
@@ -138,6 +141,8 @@ class BatchSim(GraphRunner):
         self.lidar = Lidar(
           cfg.lidar, self.mjm, n, self.robot.qpos_adr, self.robot.lidar_pos, self.robot.body_id, self.device, seed=cfg.seed, m=self.m, d=self.d
         )
+      self.randomizer = Randomizer(cfg.randomize, cfg, self.lidar, n, self.device, cfg.seed) if cfg.randomize.enabled else None
+      """Per-world domain randomization (aslam.sim.randomize), None when off."""
     self._views()
     self._gen = torch.Generator(device=self.torch_device)
     self._gen.manual_seed(cfg.seed)
@@ -229,10 +234,14 @@ class BatchSim(GraphRunner):
   def _step_impl(self) -> None:
     self._step_physics()
     self.lidar.scan(self.d.qpos, self._ones, self._counter)
+    if self.randomizer is not None:
+      self.randomizer.scan(self._ones, self._counter)
 
   def _step_physics(self) -> None:
     """Command kernel, the physics substeps with contact checks, and the state read-out."""
     cfg, m, d, n = self.cfg, self.m, self.d, self.num_envs
+    if self.randomizer is not None:
+      self.randomizer.actuate(self._cmd)  # latency and per-world wheel limits
     wp.launch(
       K.command_kernel,
       dim=n,
@@ -248,6 +257,8 @@ class BatchSim(GraphRunner):
     mjw.collision(m, d)
     self._check_contacts()
     self._readout()
+    if self.randomizer is not None:
+      self.randomizer.odometry(self._odom_gt, self._odom)
 
   def _check_contacts(self) -> None:
     d = self.d
@@ -272,6 +283,8 @@ class BatchSim(GraphRunner):
     d = self.d
     if self.layouts is not None:
       self.layouts.apply(self._reset_mask)
+    if self.randomizer is not None:
+      self.randomizer.draw(self._reset_mask, self._counter)
     wp.launch(
       K.reset_kernel,
       dim=self.num_envs,
@@ -293,6 +306,8 @@ class BatchSim(GraphRunner):
       ],
     )
     self.lidar.scan(d.qpos, self._reset_mask, self._counter)
+    if self.randomizer is not None:
+      self.randomizer.scan(self._reset_mask, self._counter)
 
   # --- public API ---------------------------------------------------------------------------
 

@@ -278,3 +278,79 @@ def test_stale_scans_give_a_zero_twist_within_half_a_second(policy):
     feeder.join(timeout=2.0)
     tr.close()
   assert not runner.is_alive()
+
+
+def test_onnx_policy_matches_the_checkpoint(policy, tmp_path):
+  """The exported ONNX model with its GRU state gives the torch path's commands, step by step."""
+  pytest.importorskip("onnxruntime")
+  from aslam.rl.export import export
+
+  written = export("env1_uncertainty", tmp_path, onnx=True, torchscript=False, slim=False)
+  onnx = load_explorer(written["onnx"])
+  assert (onnx.obs_dim, onnx.use_uncertainty, onnx.lidar.n_beams) == (policy.obs_dim, True, 128)
+  rng = np.random.default_rng(0)
+  policy.reset()
+  onnx.reset()
+  for _ in range(5):
+    obs = np.r_[rng.uniform(0.1, 10.0, 128), rng.uniform(-3, 3), rng.uniform(0, 1)].astype(np.float32)
+    np.testing.assert_allclose(onnx.step(obs), policy.step(obs), atol=1e-5)
+  policy.reset()
+  (tmp_path / "policy.json").unlink()
+  with pytest.raises(FileNotFoundError, match="policy.json"):
+    load_explorer(written["onnx"])
+
+
+def test_odometry_from_tf(policy):
+  """odom_source 'tf': the odom -> base_footprint transform on /tf drives the SLAM; other frames are ignored."""
+  from aslam.ros2.convert import transform
+  from aslam.ros2.transport import TF_QOS
+
+  tr = MemoryTransport()
+  node = ExploreNode(ExploreConfig(transport="memory", odom_source="tf"), policy, tr, log=lambda s: None)
+  node.start()
+  try:
+    scan, tf = tr.publisher("/scan", M.LaserScan, SENSOR_QOS), tr.publisher("/tf", M.TFMessage, TF_QOS)
+    for k in range(3):
+      scan.publish(_open_scan())
+      other = transform("map", "odom", np.array([5.0, 5.0, 1.0]), 0.1 * k)
+      tf.publish(M.TFMessage(transforms=[other, transform("odom", "base_footprint", np.array([0.05 * k, 0.0, 0.0]), 0.1 * k)]))
+      node.tick()
+    st = node.stats()
+    assert st["odom"] == 3 and st["slam_steps"] == 2
+    assert st["pose"][0] == pytest.approx(0.1, abs=0.05), "the SLAM follows the TF odometry"
+  finally:
+    node.shutdown()
+
+
+def test_rclpy_message_copy_round_trips():
+  """RclpyTransport's field-by-field copies, against stand-ins for rclpy message classes."""
+  import dataclasses
+
+  from aslam.ros2 import transport as T
+
+  made: dict[str, type] = {}
+
+  def standin(name: str) -> type:
+    if name not in made:
+      ours = {v: k for k, v in M.ROS_TYPES.items()}[name]
+
+      def init(self, ours=ours):
+        for f in dataclasses.fields(ours):
+          sub = getattr(ours(), f.name)
+          setattr(self, f.name, standin(M.ros_type(type(sub)))() if dataclasses.is_dataclass(sub) else sub)
+
+      made[name] = type(name.split("/")[-1], (), {"__init__": init, "get_fields_and_field_types": staticmethod(lambda: {})})
+    return made[name]
+
+  orig = T._rclpy_class
+  T._rclpy_class = standin
+  try:
+    msg = M.TFMessage(transforms=[M.TransformStamped(header=M.Header(stamp=M.stamp(1.5), frame_id="odom"), child_frame_id="base")])
+    scan = M.LaserScan(header=M.Header(frame_id="s"), angle_min=-1.0, ranges=[1.0, 2.0], intensities=[])
+    for m in (msg, scan, M.Odometry(child_frame_id="b")):
+      r = T._to_rclpy(m, standin(M.ros_type(type(m))))
+      assert type(r).__name__ == type(m).__name__
+      back = T._from_rclpy(r, type(m))
+      assert back.serialize() == m.serialize()
+  finally:
+    T._rclpy_class = orig

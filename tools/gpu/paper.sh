@@ -9,7 +9,7 @@
 #      SCENES (one scene at a time, each bounded by the time left);
 #   3. copy out: $OUT/run_<variant>.tgz (newest checkpoint, config, events, train log) for the next
 #      call or `aslam train --resume`, $OUT/eval.tgz, $OUT/paper.log.
-# Usage (device, after the bundle is staged):  BUDGET=560 bash tools/gpu/paper.sh
+# Usage (device, after the bundle is staged):  BUDGET=560 [VARIANTS=uncertainty] [BASELINES_BESIDE=1] bash tools/gpu/paper.sh
 # CPU smoke test (tests/test_gpu_scripts.py): TINY=1 OUT=/tmp/x bash tools/gpu/paper.sh
 set -uo pipefail
 T0=$(date +%s)
@@ -53,7 +53,23 @@ for v in $VARIANTS; do
   fi
 done
 
-# --- 1. training, one variant after the other ---------------------------------------------------
+# --- 1a. baselines (frontier, random) need no training: with BASELINES_BESIDE=1 they are evaluated in
+# a background process beside the training (same seed -> the same starts as the policies' evaluation)
+eval_scene() {  # $1 scene, $2 name, $3 seconds, agents...
+  local s=$1 name=$2 l=$3; shift 3
+  [ -f "$EVALS/$name/metrics.json" ] && { log "eval $name: done earlier"; return 0; }
+  log "eval $name: agents $*, $EVAL_RUNS runs x $EVAL_STEPS steps"
+  timeout -k 10 "$l" $PY -m aslam eval --agent "$@" --scenes "$s" --runs "$EVAL_RUNS" --steps "$EVAL_STEPS" \
+    --name "$name" --out-root "$EVALS" $DEVICE >"$EVALS/$name.log" 2>&1 || log "eval $name: stopped (status $?)"
+  grep -v "^Module " "$EVALS/$name.log" | grep -E "^(ppo|frontier|random)" | tee -a "$LOG"
+}
+base_pid=""
+if [ "${BASELINES_BESIDE:-0}" = "1" ]; then
+  ( for s in $SCENES; do l=$(left); [ "$l" -lt "$MIN_EVAL_S" ] && break; eval_scene "$s" "base_$s" "$l" frontier random; done ) &
+  base_pid=$!
+fi
+
+# --- 1b. training, one variant after the other --------------------------------------------------
 pack_run() {  # $1 variant: newest checkpoint + config + events + log -> $OUT/run_$1.tgz
   local v=$1 ck; ck=$(newest "$RUNS/$v"); [ -n "$ck" ] || return 0
   (cd "$RUNS" && tar -czf "$OUT/run_$v.tgz.tmp" "$v/$(basename "$ck")" "$v/config.json" $(cd "$RUNS" && ls "$v"/events.out.tfevents.* "$v"/train*.log 2>/dev/null)) \
@@ -81,18 +97,16 @@ for v in $VARIANTS; do
 done
 
 # --- 2. evaluation (both policies trained) -----------------------------------------------------
+[ -n "$base_pid" ] && wait "$base_pid"
 if [ "$all_trained" = "1" ] || [ "${EVAL_FORCE:-0}" = "1" ]; then
   agents=""; for v in $VARIANTS; do c=$(newest "$RUNS/$v"); [ -n "$c" ] && agents="$agents $c"; done
   for s in $SCENES; do
-    [ -f "$EVALS/paper_$s/metrics.json" ] && { log "eval $s: done earlier"; continue; }
     l=$(left); [ "$l" -lt "$MIN_EVAL_S" ] && { log "eval $s: not started, ${l}s left"; continue; }
-    log "eval $s: agents$agents frontier random, $EVAL_RUNS runs x $EVAL_STEPS steps"
-    timeout -k 10 "$l" $PY -m aslam eval --agent $agents frontier random --scenes "$s" --runs "$EVAL_RUNS" --steps "$EVAL_STEPS" \
-      --name "paper_$s" --out-root "$EVALS" $DEVICE 2>&1 | grep -v "^Module " >>"$LOG" || log "eval $s: stopped (status $?)"
+    if [ -f "$EVALS/base_$s/metrics.json" ]; then eval_scene "$s" "paper_$s" "$l" $agents; else eval_scene "$s" "paper_$s" "$l" $agents frontier random; fi
   done
-  (cd "$EVALS" && tar -czf "$OUT/eval.tgz" .) && log "packed evaluations -> eval.tgz"
 else
-  log "evaluation waits until every variant is trained"
+  log "policy evaluation waits until every variant is trained"
 fi
+if ls "$EVALS"/*/metrics.json >/dev/null 2>&1; then (cd "$EVALS" && tar -czf "$OUT/eval.tgz" .) && log "packed evaluations -> eval.tgz"; fi
 log "done; $(left)s of the budget unused"
 ls -la "$OUT" | tee -a "$LOG"

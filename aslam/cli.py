@@ -18,7 +18,11 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
   "finetune": ("aslam.bridge.finetune", "finetune", "Fine-tune a trained policy against an external SLAM through the training bridge."),
   "usd2mjcf": ("aslam.usd.cli", "usd2mjcf", "USD scene -> MJCF (+ mesh assets)."),
   "eval": ("aslam.eval.run", "eval", "Evaluate agents (checkpoint, random, frontier) on scenes; write tables and figures."),
-  "results": ("aslam.eval.results", "results", "Write the results page (tables beside the paper, curves, maps, training curves) from eval and train folders."),
+  "results": (
+    "aslam.eval.results",
+    "results",
+    "Write the results page (tables beside the paper, curves, maps, training curves) from eval and train folders.",
+  ),
   "plot-training": ("aslam.eval.figures", "plot_training", "Plot training curves from a tensorboard run directory."),
   "validate": ("aslam.validate.report", "validate", "Validate the Warp SLAM against gtsam; write a markdown report."),
   "ros2 explore": (

@@ -264,3 +264,41 @@ def test_env_auto_reset_draws_new_layouts_and_slam_grid_covers_them():
   for w in range(4):
     pool = spawn[int(env.sim.layouts.layout[w])]
     assert torch.isclose(pool, env.sim.pose[w]).all(-1).any()
+
+
+def test_curriculum_widens_the_layout_window_easy_to_hard():
+  from aslam.env import ActiveSlamEnv, EnvConfig
+  from aslam.env.config import CurriculumConfig
+
+  sim = SimConfig(scene="procedural:train:8", num_envs=6, device="cpu", layouts=LayoutPoolConfig(spawn_per_layout=8))
+  env = ActiveSlamEnv(EnvConfig(sim=sim, slam="toy", curriculum=CurriculumConfig(enabled=True, start=0.25, ramp_iterations=4)))
+  diff = env.sim.layouts.bank.difficulty
+  assert (np.diff(diff) >= 0).all()  # the bank is sorted easy to hard
+  drawn = set()
+  for _ in range(6):
+    env.reset()
+    drawn |= set(env.sim.layouts.layout.tolist())
+  assert drawn <= {0, 1}
+  env.on_iteration(2)
+  assert env.curriculum_fraction == pytest.approx(0.625)
+  env.on_iteration(4)
+  for _ in range(8):
+    env.reset()
+    drawn |= set(env.sim.layouts.layout.tolist())
+  assert max(drawn) >= 6
+  with pytest.raises(ValueError, match="procedural"):
+    ActiveSlamEnv(
+      EnvConfig(sim=SimConfig(scene="env1", num_envs=1, device="cpu", spawn_candidates=64), slam="toy", curriculum=CurriculumConfig(enabled=True))
+    )
+
+
+@pytest.mark.slow
+def test_train_cli_on_procedural_layouts_with_curriculum(tmp_path):
+  from aslam.cli import main
+
+  args = ["train", "--scene", "procedural:train:4", "--num-envs", "2", "--device", "cpu", "--iterations", "2", "--steps-per-env", "4"]
+  args += ["--env.curriculum.enabled", "--env.curriculum.ramp-iterations", "2", "--env.slam", "toy", "--log-root", str(tmp_path), "--run-name", "p"]
+  main(args + ["--env.sim.layouts.spawn-per-layout", "8"])
+  assert (tmp_path / "p" / "model_2.pt").is_file()
+  cfg = json.loads((tmp_path / "p" / "config.json").read_text())
+  assert cfg["env"]["sim"]["scene"] == "procedural:train:4" and cfg["env"]["curriculum"]["enabled"] is True

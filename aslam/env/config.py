@@ -14,7 +14,7 @@ from aslam.slam import SlamConfig
 from aslam.slam.toy import ToySlamConfig
 from aslam.uncertainty import UncertaintyConfig
 
-__all__ = ["ActionConfig", "EnvConfig", "action_to_command", "obs_dim"]
+__all__ = ["ActionConfig", "CurriculumConfig", "EnvConfig", "action_to_command", "obs_dim"]
 
 
 @dataclass(frozen=True)
@@ -38,6 +38,29 @@ def action_to_command(actions: torch.Tensor, cfg: ActionConfig) -> torch.Tensor:
   """(N, 2) raw actions -> (N, 2) commands [v, w] (see ``ActionConfig``)."""
   s = torch.tanh(actions) if cfg.mode == "tanh" else actions.clamp(-1.0, 1.0)
   return torch.stack([0.5 * cfg.v_max * (1.0 + s[:, 0]), cfg.w_max * s[:, 1]], dim=-1)
+
+
+@dataclass(frozen=True)
+class CurriculumConfig:
+  """Easy -> hard over training for per-world procedural layouts (scene 'procedural'): the bank is
+  sorted by difficulty; at iteration k resets draw among its easiest fraction
+  ``min(1, start + (1 - start) * k / ramp_iterations)`` (aslam.sim.layouts.WorldLayouts.set_window)."""
+
+  enabled: bool = False
+  """Use the curriculum (needs a 'procedural' scene)."""
+  start: float = 0.25
+  """Fraction of the bank (easiest first) in play at iteration 0."""
+  ramp_iterations: int = 200
+  """Iterations after which the whole bank is in play."""
+
+  def __post_init__(self) -> None:
+    if not 0 < self.start <= 1:
+      raise ValueError(f"curriculum.start must be in (0, 1], got {self.start}")
+    if self.ramp_iterations < 1:
+      raise ValueError(f"curriculum.ramp_iterations must be >= 1, got {self.ramp_iterations}")
+
+  def fraction(self, iteration: int) -> float:
+    return min(1.0, self.start + (1.0 - self.start) * max(iteration, 0) / self.ramp_iterations)
 
 
 @dataclass(frozen=True)
@@ -84,6 +107,8 @@ class EnvConfig:
   """Hash-table slots per env for visited cells (a power of two; see aslam.env.visited)."""
   visited_max_probes: int = 64
   """Linear-probing limit; an update that reaches it counts as overflow (no reward, logged)."""
+  curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)
+  """Easy -> hard layouts over training (scene 'procedural' only)."""
 
   def __post_init__(self) -> None:
     if self.variant not in ("uncertainty", "exploratory"):

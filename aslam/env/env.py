@@ -168,7 +168,20 @@ class ActiveSlamEnv(VecEnv):
     """(K, 3) spawn poses: the sim's candidates with at least ``spawn_clearance`` around the lidar."""
     self._gen = torch.Generator(device=dev)
     self._gen.manual_seed(cfg.sim.seed + 7919)
+    if cfg.curriculum.enabled and self.sim.layouts is None:
+      raise ValueError(f"EnvConfig.curriculum needs a 'procedural' scene (per-world layouts), got scene {cfg.sim.scene!r}")
+    self.curriculum_fraction = 1.0
+    """Share of the layout bank (easiest first) that resets draw from (the curriculum)."""
+    self.on_iteration(0)
     self.reset()
+
+  def on_iteration(self, iteration: int) -> None:
+    """Called by the runner before the first and after every PPO iteration: advances the curriculum."""
+    if self.cfg.curriculum.enabled:
+      f = self.cfg.curriculum.fraction(iteration)
+      if f != self.curriculum_fraction:
+        self.sim.layouts.set_window(0.0, f)
+        self.curriculum_fraction = f
 
   # --- VecEnv -------------------------------------------------------------------------------
 

@@ -161,6 +161,8 @@ class AslamRunner(OnPolicyRunner):
     total_it = start_it + num_learning_iterations
     self.timings = {"env": 0.0, "policy": 0.0, "update": 0.0}
     signalled: list[int] = []
+    if hasattr(env, "on_iteration"):
+      env.on_iteration(start_it)  # e.g. the layout curriculum, also after a resume
     previous = self._install_stop_handlers(signalled)
     try:
       self._loop(obs, start_it, total_it, steps, profile, time_limit_s, signalled, writer)
@@ -241,6 +243,8 @@ class AslamRunner(OnPolicyRunner):
       if profile:
         self.timings["update"] += t2 - t1
       self.current_learning_iteration = it + 1
+      if hasattr(env, "on_iteration"):
+        env.on_iteration(it + 1)
       collect, learn = t1 - t0, t2 - t1
       elapsed += collect + learn
       ep = env.consume_episode_stats() if hasattr(env, "consume_episode_stats") else {}

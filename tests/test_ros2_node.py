@@ -231,6 +231,27 @@ def test_safety_stop_and_speed_limits(policy):
     node.shutdown()
 
 
+def test_stale_odometry_stops_the_robot(policy):
+  tr = MemoryTransport()
+  node = ExploreNode(ExploreConfig(transport="memory", odom_timeout=0.15), policy, tr, log=lambda s: None)
+  node.start()
+  try:
+    cmds = []
+    tr.subscribe("/cmd_vel", M.Twist, RELIABLE_QOS, lambda m: cmds.append((m.linear.x, m.angular.z)))
+    scan, odom = tr.publisher("/scan", M.LaserScan, SENSOR_QOS), tr.publisher("/odom", M.Odometry, SENSOR_QOS)
+    scan.publish(_open_scan())
+    odom.publish(_odom())
+    node.tick()
+    assert cmds[-1][0] > 0
+    time.sleep(0.3)  # scans keep coming, odometry does not
+    scan.publish(_open_scan())
+    assert cmds[-1] == (0.0, 0.0), "the watchdog already stopped the robot"
+    node.tick()
+    assert cmds[-1] == (0.0, 0.0) and node.stats()["stale_stops"] == 1 and node.stats()["slam_steps"] == 0
+  finally:
+    node.shutdown()
+
+
 def _domain() -> int:
   return 100 + os.getpid() % 100
 

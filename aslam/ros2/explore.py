@@ -55,7 +55,7 @@ from aslam.ros2.convert import (
   wrap,
 )
 from aslam.ros2.policy import ExplorerPolicy, load_explorer
-from aslam.ros2.transport import LATCHED_QOS, RELIABLE_QOS, SENSOR_QOS, TF_QOS, Transport, make_transport
+from aslam.ros2.transport import LATCHED_QOS, RELIABLE_QOS, SENSOR_QOS, TF_QOS, Transport, dds_topic, make_transport
 
 __all__ = ["ExploreConfig", "ExploreNode", "explore", "robot_lidar_mount"]
 
@@ -126,6 +126,8 @@ class ExploreConfig:
       raise ValueError(f"map_every must be >= 1, got {self.map_every}")
     if self.odom_source not in ("topic", "tf"):
       raise ValueError(f"odom_source must be 'topic' or 'tf', got {self.odom_source!r}")
+    for name in ("scan_topic", "odom_topic", "tf_topic", "cmd_vel_topic", "pose_topic", "map_topic"):
+      dds_topic(getattr(self, name))
 
 
 def robot_lidar_mount() -> tuple[float, float, float]:
@@ -446,6 +448,7 @@ def explore(
   import warp as wp
 
   wp.config.quiet = True
+  wp.config.log_level = wp.LOG_WARNING
   torch.set_num_threads(1)
   pol = load_explorer(policy)
   transport = make_transport(config.transport, config.domain_id, node_name="aslam_explorer")

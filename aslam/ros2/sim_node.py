@@ -34,7 +34,7 @@ import tyro
 
 from aslam.ros2 import msgs as M
 from aslam.ros2.convert import compose, make_scan, transform
-from aslam.ros2.transport import LATCHED_QOS, RELIABLE_QOS, SENSOR_QOS, TF_QOS, make_transport
+from aslam.ros2.transport import LATCHED_QOS, RELIABLE_QOS, SENSOR_QOS, TF_QOS, dds_topic, make_transport
 
 __all__ = ["SimRos2Config", "SimRobot", "sim_ros2"]
 
@@ -75,6 +75,10 @@ class SimRos2Config:
       raise ValueError(f"cmd_timeout must be > 0, got {self.cmd_timeout}")
     if self.odom_origin not in ("spawn", "zero"):
       raise ValueError(f"odom_origin must be 'spawn' or 'zero', got {self.odom_origin!r}")
+    for name in ("scan_topic", "odom_topic", "tf_topic", "tf_static_topic", "clock_topic", "cmd_vel_topic"):
+      dds_topic(getattr(self, name))
+    if self.ground_truth_topic:
+      dds_topic(self.ground_truth_topic)
 
 
 class SimRobot:
@@ -228,6 +232,7 @@ def sim_ros2(
   from aslam.sim import BatchSim, SimConfig
 
   wp.config.quiet = True
+  wp.config.log_level = wp.LOG_WARNING
   sim = BatchSim(SimConfig(scene=scene, seed=seed, device=device, num_envs=1))
   transport = make_transport(config.transport, config.domain_id, node_name="aslam_sim")
   robot = SimRobot(config, sim, transport, None if spawn is None else np.asarray(spawn, dtype=np.float64))

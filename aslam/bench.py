@@ -77,12 +77,12 @@ def _drive(sim, k: int) -> None:
     sim.step(v, w)
 
 
-def bench_sim(sizes, scene: str, device: str, variants: list[str], reps: int) -> list[_Row]:
+def _sim_variants() -> dict[str, dict]:
+  """Named SimConfig overrides compared by ``bench --what sim``."""
   from aslam.lidar import LidarConfig
-  from aslam.sim import SimConfig
   from aslam.sim.layouts import LayoutPoolConfig
 
-  presets = {
+  return {
     "5 substeps, mesh lidar": {"substeps": 5},
     # a different procedural layout per world (256-layout training bank, difficulty 0..1), pool lidar
     "2 substeps, per-world layouts": {"substeps": 2, "scene": "procedural", "layouts": LayoutPoolConfig(count=256)},
@@ -91,6 +91,12 @@ def bench_sim(sizes, scene: str, device: str, variants: list[str], reps: int) ->
     "5 substeps, mjwarp rays, no bvh": {"substeps": 5, "lidar": LidarConfig(backend="mjwarp", mjwarp_bvh=False)},
     "5 substeps, sap_tile broadphase": {"substeps": 5, "broadphase": "sap_tile"},
   }
+
+
+def bench_sim(sizes, scene: str, device: str, variants: list[str], reps: int) -> list[_Row]:
+  from aslam.sim import SimConfig
+
+  presets = _sim_variants()
   rows = []
   for n in sizes:
     for name in variants:
@@ -232,8 +238,20 @@ def bench(
     accuracy_envs: envs for the SLAM accuracy run.
     out: optional JSON file for the raw numbers.
   """
+  from aslam.safety import check_writable, require, require_int
   from aslam.warp_util import default_device
 
+  require(what in ("sim", "slam", "accuracy", "all"), f"--what must be sim, slam, accuracy or all, got {what!r}")
+  require_int("--reps", reps)
+  require_int("--accuracy-envs", accuracy_envs)
+  for n in sizes or ():
+    require_int("--sizes", n)
+  for v in sim_variants:
+    require(v in _sim_variants(), f"--sim-variants: unknown variant {v!r}; known: {', '.join(_sim_variants())}")
+  for v in slam_variants:
+    require(v in SLAM_VARIANTS, f"--slam-variants: unknown variant {v!r}; known: {', '.join(SLAM_VARIANTS)}")
+  if out is not None:
+    check_writable(out, "--out", is_file=True)
   wp.config.quiet = True
   device = device or default_device()
   if sizes is None:
@@ -269,5 +287,7 @@ def bench(
       )
       results["accuracy"][name] = acc
   if out is not None:
+    from aslam.safety import atomic_write_text
+
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(results, indent=1))
+    atomic_write_text(out, json.dumps(results, indent=1))

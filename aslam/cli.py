@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import importlib
+import io
 import os
+import re
 import sys
 
 # name -> (module, function, one-line help)
@@ -54,6 +58,61 @@ def _one_line(e: BaseException) -> str:
   return text or type(e).__name__
 
 
+_BOX = re.compile(r"[\u2500-\u257f]|\x1b\[[0-9;]*m")
+
+
+def _box_to_line(text: str) -> str:
+  """tyro's boxed error message as one line: its title, its first section, and the flags it suggests."""
+  sections: list[list[str]] = [[]]
+  title = ""
+  for raw in text.splitlines():
+    raw = re.sub(r"\x1b\[[0-9;]*m", "", raw)
+    if raw.lstrip().startswith("\u256d"):  # top border: the title
+      title = " ".join(_BOX.sub(" ", raw).split())
+      continue
+    if re.fullmatch(r"[\s\u2502\u2500\u2570\u256f]*", raw):  # separator or bottom border
+      sections.append([])
+      continue
+    line = " ".join(_BOX.sub(" ", raw).split())
+    if line and not line.startswith("usage:"):
+      sections[-1].append(line)
+  sections = [sec for sec in sections if sec]
+  if not sections:
+    return title or "bad arguments"
+  msg = " ".join(sections[0])
+  for sec in sections[1:]:
+    if sec[0].startswith("Perhaps you meant"):
+      flags = [ln.split()[0] for ln in sec[1:] if ln.startswith("-")]
+      if flags:
+        msg += f" (perhaps you meant {', '.join(flags)})"
+  return f"{title}: {msg}" if title and not msg.lower().startswith(title.lower()) else msg
+
+
+def _parse(tyro, fn, rest: list[str], name: str, help_text: str, debug: bool) -> tuple[tuple, dict]:
+  """Parses the command line for ``fn`` without calling it (so that its own output and errors are
+  not mixed with the parser's). A parser error (bad value, unknown flag, a config check) is printed
+  as one line, exit status 2; ``--help`` prints as usual."""
+  captured: dict = {}
+
+  @functools.wraps(fn)
+  def record(*args, **kwargs):
+    captured["call"] = (args, kwargs)
+
+  err = io.StringIO()
+  try:
+    with contextlib.redirect_stderr(err):
+      tyro.cli(record, args=rest, prog=f"aslam {name}", description=help_text)
+  except SystemExit as e:
+    text = err.getvalue()
+    if e.code in (0, None) or debug:
+      sys.stderr.write(text)
+      raise
+    print(f"aslam {name}: error: {_box_to_line(text)} (see aslam {name} --help)", file=sys.stderr)
+    raise SystemExit(2) from None
+  sys.stderr.write(err.getvalue())  # warnings of the parser
+  return captured["call"]
+
+
 def main(argv: list[str] | None = None) -> None:
   """Runs one command. A user error ends with one line on stderr naming the problem and exit
   status 2 (no traceback; ``--debug`` anywhere on the line, or ASLAM_DEBUG=1, shows it); Ctrl-C
@@ -78,7 +137,8 @@ def main(argv: list[str] | None = None) -> None:
   try:
     with terminate_raises():
       fn = getattr(importlib.import_module(module), func)
-      tyro.cli(fn, args=rest, prog=f"aslam {name}", description=help_text)
+      args, kwargs = _parse(tyro, fn, rest, name, help_text, debug)
+      fn(*args, **kwargs)
   except KeyboardInterrupt:
     if debug:
       raise

@@ -238,8 +238,10 @@ def plot_demo(path: Path, sim: BatchSim, run: Rollout, title: str) -> Path:
     mx.set_xlabel("x (m)")
     mx.set_title(f"robot 0: Warp SLAM occupancy map (ATE {ate(run)[0]:.3f} m, final U {run.u[-1, 0]:.2f})")
     mx.legend(loc="upper left", fontsize=8, framealpha=0.9)
+  from aslam.safety import atomic_savefig
+
   path.parent.mkdir(parents=True, exist_ok=True)
-  fig.savefig(path, bbox_inches="tight")
+  atomic_savefig(fig, path, bbox_inches="tight")
   plt.close(fig)
   return path
 
@@ -269,8 +271,11 @@ def demo(
   Returns:
     The path of the PNG.
   """
-  if steps < 1:
-    raise ValueError(f"steps must be >= 1, got {steps}")
+  from aslam.safety import check_writable, require_int
+
+  require_int("--steps", steps)
+  require_int("--num-envs", num_envs)
+  check_writable(out, "--out")
   import warp as wp
 
   wp.config.log_level = wp.LOG_WARNING  # no line per kernel module load

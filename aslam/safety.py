@@ -33,6 +33,10 @@ __all__ = [
   "clean_stale_tmp",
   "terminate_raises",
   "pid_alive",
+  "atomic_savefig",
+  "staged_files",
+  "inside_package",
+  "output_beside",
 ]
 
 
@@ -105,10 +109,40 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     yield tmp
     os.replace(tmp, path)
   except BaseException:
-    if tmp.is_dir() and not tmp.is_symlink():
-      shutil.rmtree(tmp, ignore_errors=True)
-    else:
-      tmp.unlink(missing_ok=True)
+    _remove(tmp)
+    raise
+
+
+def _remove(p: Path) -> None:
+  if p.is_dir() and not p.is_symlink():
+    shutil.rmtree(p, ignore_errors=True)
+  else:
+    p.unlink(missing_ok=True)
+
+
+@contextlib.contextmanager
+def staged_files(folder: str | Path) -> Iterator:
+  """Several outputs of one command, all or none: yields ``stage(name) -> temporary path`` for files
+  in ``folder``; when the block ends normally every temporary is renamed onto its target (renames
+  only, after all the work), else (an error, Ctrl-C, SIGTERM) every temporary is removed and the
+  previous outputs are left as they were."""
+  folder = Path(folder)
+  staged: list[tuple[Path, Path]] = []
+
+  def stage(name: str) -> Path:
+    target = folder / name
+    tmp = tmp_name(target)
+    staged.append((tmp, target))
+    return tmp
+
+  try:
+    with terminate_raises():
+      yield stage
+      for tmp, target in staged:
+        os.replace(tmp, target)
+  except BaseException:
+    for tmp, _ in staged:
+      _remove(tmp)
     raise
 
 
@@ -116,6 +150,38 @@ def atomic_write_text(path: str | Path, text: str) -> None:
   """Writes ``text`` to ``path`` through a temporary file and a rename (never half-written)."""
   with atomic_path(path) as tmp:
     tmp.write_text(text)
+
+
+def atomic_savefig(fig, path: str | Path, **kwargs) -> Path:
+  """``fig.savefig`` to ``path`` through a temporary file (the format from the suffix, default PNG)."""
+  path = Path(path)
+  fmt = kwargs.pop("format", None) or (path.suffix[1:].lower() or "png")
+  with atomic_path(path) as tmp:
+    fig.savefig(tmp, format=fmt, **kwargs)
+  return path
+
+
+def inside_package(path: str | Path) -> bool:
+  """Whether ``path`` lies inside the installed aslam package or its assets (shipped files: never an output folder)."""
+  import aslam
+  from aslam.scenes.registry import assets_dir
+
+  p = Path(path).resolve()
+  roots = [Path(aslam.__file__).resolve().parent, assets_dir().resolve()]
+  return any(p == r or r in p.parents for r in roots)
+
+
+def output_beside(source: str | Path, name: str, fallback: str | Path) -> Path:
+  """Default output path: ``name`` beside the file ``source`` (e.g. a checkpoint in a user's run
+  folder), or ``fallback`` when ``source`` is a shipped file inside the package or its folder is not writable."""
+  folder = Path(source).parent
+  if not inside_package(folder):
+    try:
+      check_writable(folder)
+      return folder / name
+    except UserError:
+      pass
+  return Path(fallback)
 
 
 def pid_alive(pid: int) -> bool:
@@ -146,10 +212,7 @@ def clean_stale_tmp(folder: str | Path, prefix: str = "") -> list[Path]:
     m = _TMP.match(p.name)
     if not m or not p.name.startswith(prefix) or pid_alive(int(m.group(1))):
       continue
-    if p.is_dir() and not p.is_symlink():
-      shutil.rmtree(p, ignore_errors=True)
-    else:
-      p.unlink(missing_ok=True)
+    _remove(p)
     removed.append(p)
   return removed
 

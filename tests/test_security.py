@@ -141,3 +141,154 @@ def test_every_command_refuses_a_malicious_checkpoint(command: str, tmp_path: Pa
     assert "model_1.pt" in str(e.value)
   assert not target.exists(), f"{command} ran the checkpoint's payload"
   assert not out.exists() or not any(out.rglob("*")), f"{command} wrote {list(out.rglob('*'))}"
+
+
+# --- one error path: bad numbers, unknown names, unwritable outputs ---------------------------------
+
+BLOCK = "blocker"  # a plain file: any output path under it cannot be created (even as root)
+
+BAD_CASES = [
+  (["train", "--steps-per-env", "0", "--device", "cpu"], "steps_per_env"),
+  (["train", "--iterations", "0", "--device", "cpu"], "iterations"),
+  (["train", "--bench", "-1", "--device", "cpu"], "--bench"),
+  (["train", "--num-envs", "0", "--device", "cpu", "--env.slam", "toy"], "num_envs"),
+  (["train", "--device", "cpu", "--env.slam", "toy", "--log-root", f"{BLOCK}/runs"], "not a folder"),
+  (["bench", "--what", "nosuch"], "nosuch"),
+  (["bench", "--reps", "0", "--device", "cpu"], "--reps"),
+  (["bench", "--sizes", "0", "--device", "cpu"], "--sizes"),
+  (["bench", "--slam-variants", "nosuch", "--device", "cpu"], "nosuch"),
+  (["bench", "--out", f"{BLOCK}/b.json", "--device", "cpu"], "not a folder"),
+  (["eval", "--runs", "0", "--device", "cpu"], "--runs"),
+  (["eval", "--steps", "0", "--device", "cpu"], "--steps"),
+  (["eval", "--curve-every", "0", "--device", "cpu"], "--curve-every"),
+  (["eval", "--agent", "random", "--scenes", "nosuch", "--device", "cpu"], "nosuch"),
+  (["eval", "--agent", "random", "--scenes", "env1", "--out-root", f"{BLOCK}/r", "--device", "cpu"], "not a folder"),
+  (["validate", "--num-envs", "0", "--steps", "-5"], "--steps"),
+  (["validate", "--envs", "0"], "--envs"),
+  (["validate", "--out", f"{BLOCK}/v"], "not a folder"),
+  (["play", "--checkpoint", "env1_uncertainty", "--steps", "0"], "--steps"),
+  (["play", "--checkpoint", "env1_uncertainty", "--num-envs", "0"], "--num-envs"),
+  (["play", "--checkpoint", "nosuch"], "nosuch"),
+  (["play", "--checkpoint", "env1_uncertainty", "--out", f"{BLOCK}/p.png", "--device", "cpu"], "not a folder"),
+  (["demo", "--steps", "0"], "--steps"),
+  (["demo", "--num-envs", "0"], "--num-envs"),
+  (["demo", "--out", f"{BLOCK}/d"], "not a folder"),
+  (["export", "--checkpoint", "env1_uncertainty", "--opset", "3"], "--opset"),
+  (["export", "--checkpoint", "env1_uncertainty", "--out-dir", f"{BLOCK}/e"], "not a folder"),
+  (["export", "--checkpoint", "garbage.pt"], "garbage.pt"),
+  (["finetune", "--checkpoint", "env1_uncertainty", "--num-envs", "0", "--device", "cpu"], "num_envs"),
+  (["finetune", "--checkpoint", "env1_uncertainty", "--device", "cpu", "--log-root", f"{BLOCK}/ft"], "not a folder"),
+  (["procgen", "--count", "0"], "--count"),
+  (["plot-training", "nosuch_run"], "nosuch_run"),
+  (["maze2mjcf", "nosuch.json", "--out-dir", "m"], "nosuch.json"),
+  (["nosuchcommand"], "unknown command"),
+]
+
+
+@pytest.mark.parametrize(("args", "needle"), BAD_CASES, ids=[" ".join(a) for a, _ in BAD_CASES])
+def test_bad_input_is_one_line_status_2_and_writes_nothing(args, needle, tmp_path: Path, monkeypatch, capsys):
+  monkeypatch.chdir(tmp_path)
+  (tmp_path / BLOCK).write_text("x")
+  (tmp_path / "garbage.pt").write_bytes(b"not a checkpoint")
+  before = sorted(tmp_path.rglob("*"))
+  with pytest.raises(SystemExit) as e:
+    main(args)
+  err = capsys.readouterr().err
+  assert e.value.code == 2, err
+  lines = [ln for ln in err.splitlines() if ln.startswith("aslam")]
+  assert len(lines) == 1 and needle in lines[0], err
+  assert "Traceback" not in err
+  assert sorted(tmp_path.rglob("*")) == before, "a bad command left files or folders behind"
+
+
+def test_debug_shows_the_traceback(tmp_path: Path, monkeypatch):
+  monkeypatch.chdir(tmp_path)
+  with pytest.raises(ValueError, match="--reps"):
+    main(["--debug", "bench", "--reps", "0", "--device", "cpu"])
+  monkeypatch.setenv("ASLAM_DEBUG", "1")
+  with pytest.raises(ValueError, match="--steps"):
+    main(["demo", "--steps", "0"])
+
+
+# --- outputs: never into the package, atomic, signal-safe --------------------------------------------
+
+
+def test_export_of_a_shipped_policy_writes_under_results_not_the_package(tmp_path: Path, monkeypatch):
+  from aslam.rl.export import export
+  from aslam.scenes.registry import assets_dir
+
+  monkeypatch.chdir(tmp_path)
+  policies = assets_dir() / "policies"
+  before = sorted(p.name for p in policies.rglob("*"))
+  written = export("env1_uncertainty", onnx=False, torchscript=False)
+  assert Path(written["slim"]).resolve() == (tmp_path / "results" / "export" / "env1_uncertainty" / "policy.pt").resolve()
+  assert sorted(p.name for p in policies.rglob("*")) == before
+  # a user's run folder keeps the export beside the checkpoint
+  run = tmp_path / "runs" / "mine"
+  run.mkdir(parents=True)
+  (run / "model_3.pt").write_bytes((tmp_path / "results" / "export" / "env1_uncertainty" / "policy.pt").read_bytes())
+  written = export(run, onnx=False, torchscript=False)
+  assert Path(written["meta"]).parent == run / "exported"
+  assert not [p for p in tmp_path.rglob(".*tmp*")]
+
+
+_SLOW_EXPORT = """
+import sys, time, torch
+from pathlib import Path
+flag = Path(sys.argv[1])
+orig = torch.save
+def slow_save(obj, f, *a, **k):  # the slim policy.pt is being written (after ONNX and TorchScript): signal the test, then hang
+  orig(obj, f, *a, **k)
+  flag.write_text(str(f))
+  time.sleep(60)
+torch.save = slow_save
+from aslam.cli import main
+main(["export", "--checkpoint", "env1_uncertainty", "--out-dir", sys.argv[2]])
+"""
+
+
+def _export_until_staged(tmp_path: Path, out: Path):
+  import subprocess
+  import sys
+  import time
+
+  flag = tmp_path / "staged.flag"
+  flag.unlink(missing_ok=True)
+  proc = subprocess.Popen([sys.executable, "-c", _SLOW_EXPORT, str(flag), str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+  t0 = time.time()
+  while not flag.exists():
+    assert proc.poll() is None, proc.communicate()
+    assert time.time() - t0 < 120, "export never reached policy.pt"
+    time.sleep(0.05)
+  assert Path(flag.read_text()).name.startswith(".policy.pt.tmp")
+  return proc
+
+
+@pytest.mark.slow
+def test_sigterm_and_sigkill_during_export_leave_the_previous_export(tmp_path: Path):
+  import hashlib
+  import signal
+
+  from aslam.rl.export import export
+
+  out = tmp_path / "exp"
+  export("env1_uncertainty", out_dir=out)
+  digest = {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in out.iterdir()}
+  assert set(digest) == {"policy.onnx", "policy.ts.pt", "policy.pt", "policy.json"}
+
+  def same() -> bool:
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in out.iterdir()} == digest
+
+  proc = _export_until_staged(tmp_path, out)
+  assert [p.name for p in out.iterdir() if p.name.startswith(".")], "nothing staged"
+  proc.send_signal(signal.SIGTERM)
+  _, err = proc.communicate(timeout=60)
+  assert proc.returncode == 143, err.decode()
+  assert same(), "SIGTERM changed the previous export or left staging files"
+  # SIGKILL cannot clean up: the staging file stays, the next export removes it
+  proc = _export_until_staged(tmp_path, out)
+  proc.kill()
+  proc.wait(timeout=30)
+  assert [p for p in out.iterdir() if p.name.startswith(".policy")], "expected a stale temporary after SIGKILL"
+  export("env1_uncertainty", out_dir=out, onnx=False)
+  assert not [p for p in out.iterdir() if p.name.startswith(".")]

@@ -146,7 +146,9 @@ def plot(runs: dict[str, list[dict[str, float]]], steps_per_iteration: dict[str,
   axes[1, 1].set_yscale("log")
   axes[0, 0].legend(fontsize=8)
   fig.tight_layout()
-  fig.savefig(path)
+  from aslam.safety import atomic_savefig
+
+  atomic_savefig(fig, path)
   plt.close(fig)
 
 

@@ -125,6 +125,9 @@ def finetune(cfg: Annotated[FinetuneConfig, tyro.conf.arg(name="")]) -> Path:
   run_dir = Path(cfg.run.log_root) / name
   if run_dir.exists() and any(run_dir.glob("model_*.pt")):
     raise FileExistsError(f"run folder {run_dir} already holds checkpoints: pick another --run-name")
+  from aslam.safety import check_writable
+
+  check_writable(run_dir, "run folder")
   env, runner, tcfg = build_finetune(cfg, ckpt, run_dir)
   try:
     import aslam

@@ -49,8 +49,10 @@ def _plt():
 
 def _save(fig, path: Path) -> Path:
   path = Path(path)
+  from aslam.safety import atomic_savefig
+
   path.parent.mkdir(parents=True, exist_ok=True)
-  fig.savefig(path)
+  atomic_savefig(fig, path)
   _plt().close(fig)
   return path
 
@@ -239,9 +241,16 @@ def plot_training(
     tags: scalar tags to plot; default: the main episode, SLAM, loss and throughput tags present.
     smooth: moving-average window (iterations).
   """
+  from aslam.safety import check_writable, require_int
+
   dirs = [Path(d) for d in (run_dir if isinstance(run_dir, (tuple, list)) else (run_dir,))]
   if not dirs:
     raise ValueError("plot-training: give at least one run folder")
+  require_int("--smooth", smooth)
+  for d in dirs:
+    if not d.is_dir():
+      raise FileNotFoundError(f"plot-training: run folder not found: {d}")
+  check_writable(Path(out) if out is not None else dirs[0] / "training_curves.png", "--out", is_file=True)
   data = {d: training_scalars(d) for d in dirs}
   present = [t for t in dict.fromkeys(t for v in data.values() for t in v)]
   chosen = list(tags) if tags else [t for t in DEFAULT_TAGS if t in present] or present[:16]

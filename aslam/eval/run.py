@@ -33,6 +33,7 @@ from aslam.env.config import ActionConfig
 from aslam.eval.agents import FrontierConfig, make_agent
 from aslam.eval.metrics import SeenCells, ate_rmse, summarize, visited_cells
 from aslam.eval.raster import FreeSpaceRaster, RasterConfig, scene_raster
+from aslam.safety import atomic_path, atomic_write_text, check_writable, require, require_int
 from aslam.scenes.registry import BUILTIN_SCENES, SceneError, resolve_scene
 from aslam.slam import MapBackend
 from aslam.uncertainty import UncertaintyConfig, u_fixed
@@ -384,14 +385,14 @@ def write_table(path: Path, results: list[SceneResult], header: list[str]) -> st
             "raster (0.05 m, at lidar height) crossed by lidar beams from the true pose. Collision: physical contact. Best: max "
             "(min for ATE and U). ± is the population sd over runs. Paper numbers are its Table (Env 4 = warehouse); it reports no mean explored %."]  # fmt: skip
   text = "\n".join(lines) + "\n"
-  path.write_text(text)
+  atomic_write_text(path, text)
   return text
 
 
 def write_csv(path: Path, results: list[SceneResult], seed: int) -> None:
   per_run = [k for k in METRICS if k != "length"]
   keys = ["agent", "scene", "run", "seed", "start_x", "start_y", "start_yaw", "length", "collided", "terminated", *per_run]
-  with path.open("w", newline="") as f:
+  with atomic_path(path) as tmp, tmp.open("w", newline="") as f:
     wr = csv.writer(f)
     wr.writerow(keys)
     for r in results:
@@ -441,7 +442,7 @@ def write_json(path: Path, results: list[SceneResult], meta: dict[str, Any]) -> 
         "explored_curve": {"steps": r.curve_steps, "explored_pct": r.curve.T},
       }
     )
-  path.write_text(json.dumps(_jsonable(out), indent=1))
+  atomic_write_text(path, json.dumps(_jsonable(out), indent=1))
 
 
 def _git_commit() -> str:
@@ -484,6 +485,16 @@ def eval(
 
   from aslam.warp_util import default_device
 
+  o = options
+  require_int("--runs", o.runs, allow_none=True)
+  require_int("--steps", o.steps)
+  require_int("--curve-every", o.curve_every)
+  require_int("--max-lag", o.max_lag, minimum=0)
+  require_int("--torch-threads", torch_threads, allow_none=True)
+  for flag, v in (("--collision-range", o.collision_range), ("--spawn-clearance", o.spawn_clearance), ("--spawn-margin", o.spawn_margin)):
+    require(v >= 0, f"{flag} must be >= 0, got {v}")
+  require(bool([s for a in agent for s in a.split(",") if s]), "--agent: give at least one agent (random, frontier or a checkpoint)")
+  check_writable(out_root, "--out-root")
   wp.config.quiet = True
   dev = options.device or default_device()
   if torch_threads is not None:
@@ -510,7 +521,7 @@ def eval(
   agents = [make_agent(s, device=dev, seed=seed, frontier=opts.frontier, stochastic=opts.stochastic) for s in specs]
   label = name or "-".join(_slug(a.name) for a in agents)
   out = Path(out_root) / label
-  out.mkdir(parents=True, exist_ok=True)
+  check_writable(out, "results folder")
   date = datetime.datetime.now().isoformat(timespec="seconds")
   print(f"aslam eval -> {out}: agents {[a.name for a in agents]}, scenes {ok_scenes}, {n_runs} runs x {steps} steps, seed {seed}, device {dev}")
   results: list[SceneResult] = []
@@ -542,6 +553,7 @@ def eval(
     f"{date}, commit {meta['commit'] or '?'}, device {dev} ({device_name}); {n_runs} runs x up to {steps} steps per scene, seed {seed}.",
     "Cells are 0.10 m cells of the ground-truth trajectory. Each cell: mean ± sd (best) over runs.",
   ]
+  out.mkdir(parents=True, exist_ok=True)  # only now: an evaluation that fails leaves no empty folder
   write_table(out / "table.md", results, header)
   write_csv(out / "metrics.csv", results, seed)
   write_json(out / "metrics.json", results, meta)

@@ -104,68 +104,74 @@ def export(
 
   Args:
     checkpoint: a model_<it>.pt, a run folder (its newest checkpoint) or 'latest'.
-    out_dir: output folder; default: <checkpoint folder>/exported.
+    out_dir: output folder; default: <checkpoint folder>/exported, or results/export/<checkpoint name> for a
+      shipped policy (never inside the installed package) or a read-only checkpoint folder.
     onnx: write policy.onnx (dynamic batch).
     torchscript: write policy.ts.pt (torch.jit.script).
     slim: write policy.pt, the checkpoint without critic and optimizer state (about a third of the
       size): ``aslam play``, ``aslam eval`` and ``aslam finetune`` take it like a model_<it>.pt
       (fine-tuning then starts a fresh critic), ``--resume`` does not.
     opset: ONNX opset version.
+
+  The files are written to hidden temporaries and renamed into place together at the end: an error,
+  Ctrl-C or SIGTERM leaves the previous export as it was; temporaries of a SIGKILLed export are
+  removed by the next one.
   """
+  from aslam.safety import check_writable, clean_stale_tmp, output_beside, require, staged_files
+
+  require(onnx or torchscript or slim, "nothing to export: --no-onnx, --no-torchscript and --no-slim together leave only policy.json")
+  require(7 <= opset <= 23, f"--opset must be an ONNX opset between 7 and 23, got {opset}")
   path = find_checkpoint(str(checkpoint))
+  out = Path(out_dir) if out_dir is not None else output_beside(path, "exported", Path("results") / "export" / path.stem)
+  check_writable(out, "--out-dir")
   actor, cfg, infos = load_policy(path)
   model = ExportedActor(actor, cfg.env.action).eval()
-  out = Path(out_dir) if out_dir is not None else path.parent / "exported"
   out.mkdir(parents=True, exist_ok=True)
+  clean_stale_tmp(out, ".policy")  # left by an export killed with SIGKILL
   written: dict[str, str] = {}
   obs, h = torch.zeros(1, model.obs_dim), model.initial_state(1)
-  if onnx:
-    f = out / "policy.onnx"
-    tmp = f.with_name(f".{f.name}.tmp")
-    with warnings.catch_warnings():
-      # rsl-rl/torch warn about GRU batch sizes unless h0 is an input: here it is
-      warnings.simplefilter("ignore")
-      torch.onnx.export(
-        model,
-        (obs, h),
-        str(tmp),
-        input_names=["obs", "h_in"],
-        output_names=["cmd", "actions", "h_out"],
-        dynamic_axes={"obs": {0: "batch"}, "h_in": {1: "batch"}, "cmd": {0: "batch"}, "actions": {0: "batch"}, "h_out": {1: "batch"}},
-        opset_version=opset,
-        dynamo=False,
+  with staged_files(out) as stage:
+    if onnx:
+      tmp = stage("policy.onnx")
+      with warnings.catch_warnings():
+        # rsl-rl/torch warn about GRU batch sizes unless h0 is an input: here it is
+        warnings.simplefilter("ignore")
+        torch.onnx.export(
+          model,
+          (obs, h),
+          str(tmp),
+          input_names=["obs", "h_in"],
+          output_names=["cmd", "actions", "h_out"],
+          dynamic_axes={"obs": {0: "batch"}, "h_in": {1: "batch"}, "cmd": {0: "batch"}, "actions": {0: "batch"}, "h_out": {1: "batch"}},
+          opset_version=opset,
+          dynamo=False,
+        )
+      written["onnx"] = str(out / "policy.onnx")
+    if torchscript:
+      torch.jit.script(model).save(str(stage("policy.ts.pt")))
+      written["torchscript"] = str(out / "policy.ts.pt")
+    if slim:
+      data = load_checkpoint(path)
+      torch.save(
+        {"actor_state_dict": data["actor_state_dict"], "iter": data.get("iter"), "infos": data.get("infos"), "slim": True}, stage("policy.pt")
       )
-    tmp.replace(f)
-    written["onnx"] = str(f)
-  if torchscript:
-    f = out / "policy.ts.pt"
-    tmp = f.with_name(f".{f.name}.tmp")
-    torch.jit.script(model).save(str(tmp))
-    tmp.replace(f)
-    written["torchscript"] = str(f)
-  if slim:
-    f = out / "policy.pt"
-    tmp = f.with_name(f".{f.name}.tmp")
-    data = load_checkpoint(path)
-    torch.save({"actor_state_dict": data["actor_state_dict"], "iter": data.get("iter"), "infos": data.get("infos"), "slim": True}, tmp)
-    tmp.replace(f)
-    written["slim"] = str(f)
-  n_beams = cfg.env.sim.lidar.n_beams
-  layout = [f"range_{i}" for i in range(n_beams)] + ["yaw"] + (["U"] if cfg.env.variant == "uncertainty" else [])
-  meta = {
-    "checkpoint": str(path),
-    "variant": cfg.env.variant,
-    "obs_dim": model.obs_dim,
-    "obs_layout": layout,
-    "hidden": {"layers": model.num_layers, "size": model.hidden_size},
-    "inputs": {"obs": ["batch", model.obs_dim], "h_in": [model.num_layers, "batch", model.hidden_size]},
-    "outputs": {"cmd": ["batch", 2], "actions": ["batch", 2], "h_out": [model.num_layers, "batch", model.hidden_size]},
-    "action_mapping": {"mode": cfg.env.action.mode, "v_max": cfg.env.action.v_max, "w_max": cfg.env.action.w_max},
-    "lidar": {"n_beams": n_beams, "fov": cfg.env.sim.lidar.fov, "min_range": cfg.env.sim.lidar.min_range, "max_range": cfg.env.sim.lidar.max_range},
-    "uncertainty": infos["config"]["env"]["uncertainty"],
-  }
-  (out / "policy.json").write_text(json.dumps(meta, indent=2))
-  written["meta"] = str(out / "policy.json")
+      written["slim"] = str(out / "policy.pt")
+    n_beams = cfg.env.sim.lidar.n_beams
+    layout = [f"range_{i}" for i in range(n_beams)] + ["yaw"] + (["U"] if cfg.env.variant == "uncertainty" else [])
+    meta = {
+      "checkpoint": str(path),
+      "variant": cfg.env.variant,
+      "obs_dim": model.obs_dim,
+      "obs_layout": layout,
+      "hidden": {"layers": model.num_layers, "size": model.hidden_size},
+      "inputs": {"obs": ["batch", model.obs_dim], "h_in": [model.num_layers, "batch", model.hidden_size]},
+      "outputs": {"cmd": ["batch", 2], "actions": ["batch", 2], "h_out": [model.num_layers, "batch", model.hidden_size]},
+      "action_mapping": {"mode": cfg.env.action.mode, "v_max": cfg.env.action.v_max, "w_max": cfg.env.action.w_max},
+      "lidar": {"n_beams": n_beams, "fov": cfg.env.sim.lidar.fov, "min_range": cfg.env.sim.lidar.min_range, "max_range": cfg.env.sim.lidar.max_range},
+      "uncertainty": infos["config"]["env"]["uncertainty"],
+    }
+    stage("policy.json").write_text(json.dumps(meta, indent=2))
+    written["meta"] = str(out / "policy.json")
   for k, v in written.items():
     print(f"{k}: {v}")
   return written

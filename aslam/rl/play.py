@@ -83,8 +83,10 @@ def plot_rollout(
   ax.set_title(title, fontsize=9)
   ax.legend(loc="upper right", fontsize=8)
   fig.tight_layout()
+  from aslam.safety import atomic_savefig
+
   path.parent.mkdir(parents=True, exist_ok=True)
-  fig.savefig(path)
+  atomic_savefig(fig, path)
   plt.close(fig)
 
 
@@ -165,7 +167,8 @@ def play(
     num_envs: robots simulated (env 0 is drawn).
     seed: spawn and noise seed.
     device: torch/Warp device; default: CUDA when present.
-    out: PNG path; default: <checkpoint folder>/play_<checkpoint name>_<scene>.png.
+    out: PNG path; default: <checkpoint folder>/play_<checkpoint name>_<scene>.png, or
+      results/play/... for a shipped policy (never inside the installed package) or a read-only folder.
     viewer: mirror the rollout in the interactive MuJoCo viewer.
     video: also write an MP4 of the rollout here.
     video_size: (width, height) of the video.
@@ -174,17 +177,24 @@ def play(
       truth, SLAM pose with covariance, map; docs/ros2.md).
     live: serve the rollout live to Foxglove on ws://127.0.0.1:8765 (needs foxglove-sdk).
   """
+  from aslam.safety import check_writable, output_beside, require_int
   from aslam.warp_util import default_device
 
+  require_int("--steps", steps)
+  require_int("--num-envs", num_envs)
   path = find_checkpoint(str(checkpoint))
   dev = device or default_device()
   actor, cfg, _ = load_policy(path, device=dev)
   env_cfg = cfg.env
   sim_cfg = dataclasses.replace(env_cfg.sim, scene=scene or env_cfg.sim.scene, num_envs=num_envs, seed=seed, device=dev)
   env_cfg = dataclasses.replace(env_cfg, sim=sim_cfg, slam=slam or env_cfg.slam, episode_length=steps, auto_reset=False)
-  env = ActiveSlamEnv(env_cfg)
   scene_name = Path(sim_cfg.scene).stem
-  out = Path(out) if out is not None else path.parent / f"play_{path.stem}_{scene_name}.png"
+  png = f"play_{path.stem}_{scene_name}.png"
+  out = Path(out) if out is not None else output_beside(path, png, Path("results") / "play" / png)
+  check_writable(out, "--out", is_file=True)
+  if video is not None:
+    check_writable(video, "--video", is_file=True)
+  env = ActiveSlamEnv(env_cfg)
 
   mirror = _Mirror(env) if (viewer or video is not None) else None
   view = renderer = writer = camera = None

@@ -79,6 +79,9 @@ def _write_json(path: Path, data: dict) -> None:
 
 def train(cfg: Annotated[TrainConfig, tyro.conf.arg(name="")]) -> Path | None:
   """Train an Active-SLAM policy (PPO + GRU, rsl-rl). Returns the run folder (None with --bench)."""
+  from aslam.safety import check_writable, require_int
+
+  require_int("--bench", cfg.bench, minimum=0)
   ckpt = find_checkpoint(cfg.resume, cfg.run.log_root) if cfg.resume else None  # fails before anything is written
   cfg = resolve(cfg)
   if cfg.bench > 0:
@@ -92,6 +95,7 @@ def train(cfg: Annotated[TrainConfig, tyro.conf.arg(name="")]) -> Path | None:
     run_dir = Path(cfg.run.log_root) / name
     if run_dir.exists() and any(run_dir.glob("model_*.pt")):
       raise FileExistsError(f"run folder {run_dir} already holds checkpoints: pick another --run-name or --resume {run_dir}")
+  check_writable(run_dir, "run folder")
   main_rank = int(os.environ.get("RANK", "0")) == 0 or not cfg.distributed
   env, runner = build(cfg, log_dir=run_dir if main_rank else None)
   import aslam

@@ -60,14 +60,21 @@ def procgen(
   """
   import json
 
+  from aslam.safety import atomic_write_text, check_writable, require, require_int
   from aslam.scenes.procedural import heldout_specs, layouts_to_json, train_specs
+
+  require_int("--count", count)
+  require_int("--start", start, minimum=0)
+  require(0.0 <= difficulty[0] <= difficulty[1] <= 1.0, f"--difficulty must be lo hi with 0 <= lo <= hi <= 1, got {difficulty}")
+  check_writable(out, "--out", is_file=True)
+  for p, flag in ((mjcf_dir, "--mjcf-dir"), (png, "--png")):
+    if p is not None:
+      check_writable(p, flag, is_file=flag == "--png")
 
   specs = heldout_specs(count, start) if split == "test" else train_specs(count, start, difficulty)
   data = layouts_to_json(specs, cfg, meta={"split": split, "start": start, "count": count})
   out.parent.mkdir(parents=True, exist_ok=True)
-  tmp = out.with_name(f".{out.name}.tmp")
-  tmp.write_text(json.dumps(data, indent=1))
-  tmp.replace(out)
+  atomic_write_text(out, json.dumps(data, indent=1))
   print(f"wrote {len(specs)} {split} layouts to {out}")
   if mjcf_dir is not None:
     for p in write_scenes(out, mjcf_dir):
@@ -103,5 +110,7 @@ def draw_layouts(layouts, path: Path, cols: int = 5) -> None:
     ax.set_aspect("equal")
     ax.set_title(f"{L.name} {L.arena[0]:.1f} x {L.arena[1]:.1f} m", fontsize=8)
   path.parent.mkdir(parents=True, exist_ok=True)
-  fig.savefig(path, dpi=80, bbox_inches="tight")
+  from aslam.safety import atomic_savefig
+
+  atomic_savefig(fig, path, dpi=80, bbox_inches="tight")
   plt.close(fig)

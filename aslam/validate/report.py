@@ -139,7 +139,9 @@ def _plot(path: Path, win: dict, wrong: dict, fl: dict, ro, nees_traces: dict) -
   a.set(xlabel="step", ylabel=f"ms per step call ({ro.num_envs} envs, 25-step moving average)", title="cost per step against trajectory length (CPU)")
   a.legend(fontsize=7)
   fig.tight_layout()
-  fig.savefig(path, dpi=110)
+  from aslam.safety import atomic_savefig
+
+  atomic_savefig(fig, path, dpi=110)
   plt.close(fig)
 
 
@@ -169,10 +171,13 @@ def validate(
   import warp as wp
 
   from aslam.gtsam_backend.config import GtsamSlamConfig
+  from aslam.safety import atomic_write_text, check_writable, require_int
 
+  for flag, v in (("--random-windows", random_windows), ("--steps", steps), ("--num-envs", num_envs), ("--record-every", record_every)):
+    require_int(flag, v)
+  require_int("--iterations", iterations)
+  out = check_writable(out, "--out")
   wp.config.quiet = True
-  out = Path(out)
-  out.mkdir(parents=True, exist_ok=True)
   t0 = time.perf_counter()
   date = time.strftime("%Y-%m-%d %H:%M")
   print(f"aslam validate -> {out} ({date})", flush=True)
@@ -295,9 +300,10 @@ def validate(
       np.max(v) > 100 * S.COV_TOL for k, v in {**wrong, **{f"env1 {k}": x for k, x in wrong_env1.items()}}.items() if not k.endswith("correct")
     ),
   }
-  (out / "results.json").write_text(json.dumps(results, indent=1, default=float))
+  out.mkdir(parents=True, exist_ok=True)  # only now: a validation that fails leaves no empty folder
+  atomic_write_text(out / "results.json", json.dumps(results, indent=1, default=float))
   _plot(out / "report.png", win, {f"{k} (random)": v for k, v in wrong.items() if k != "correct"}, {"errors": fl_err}, ro, nees_tr)
-  (out / "report.md").write_text(_markdown(results, win))
+  atomic_write_text(out / "report.md", _markdown(results, win))
   print(f"  wrote {out / 'report.md'}, {out / 'report.png'} ({time.perf_counter() - t0:.0f} s)", flush=True)
   return results
 

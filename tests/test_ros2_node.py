@@ -375,3 +375,20 @@ def test_rclpy_message_copy_round_trips():
       assert back.serialize() == m.serialize()
   finally:
     T._rclpy_class = orig
+
+
+def test_cyclone_participants_use_the_loopback_interface_only(tmp_path):
+  """Cyclone's own trace of a participant made with loopback_config(): the one interface it selects
+  is the loopback one, its address 127.0.0.1, multicast off."""
+  log = tmp_path / "cyclone.log"
+  cfg = loopback_config().replace("</Discovery>", f"</Discovery><Tracing><Verbosity>config</Verbosity><OutputFile>{log}</OutputFile></Tracing>")
+  tr = CycloneTransport(100 + (os.getpid() + 71) % 100, cfg)
+  try:
+    tr.publisher("/cmd_vel", M.Twist, RELIABLE_QOS).publish(M.Twist())
+  finally:
+    tr.close()
+  text = log.read_text()
+  sel = [ln for ln in text.splitlines() if "selected interfaces:" in ln]
+  assert sel and all("lo (" in ln and ln.count("(index") == 1 for ln in sel), sel
+  assert "ownip: udp/127.0.0.1" in text
+  assert "AllowMulticast/#text: false" in text

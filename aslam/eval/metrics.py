@@ -69,11 +69,16 @@ def ate_rmse(gt: np.ndarray, est: np.ndarray) -> float:
 
 
 def explored_fraction(seen: np.ndarray | torch.Tensor, free: np.ndarray | torch.Tensor) -> np.ndarray | torch.Tensor:
-  """|seen & free| / |free| for seen (H, W) or (N, H, W) and the free raster (H, W)."""
+  """|seen & free| / |free| for seen (H, W) or (N, H, W) and the free raster (H, W), or (N, H, W) per
+  world (per-world layouts: each world's share of its own free space)."""
   if isinstance(seen, torch.Tensor):
     free_t = torch.as_tensor(free, device=seen.device).bool()
+    if free_t.dim() == 3:
+      return (seen.bool() & free_t).sum((-2, -1)).double() / free_t.sum((-2, -1)).clamp_min(1).double()
     return (seen.bool() & free_t).sum((-2, -1)).double() / max(int(free_t.sum()), 1)
   seen, free = np.asarray(seen, dtype=bool), np.asarray(free, dtype=bool)
+  if free.ndim == 3:
+    return (seen & free).sum((-2, -1)) / np.maximum(free.sum((-2, -1)), 1)
   return (seen & free).sum((-2, -1)) / max(int(free.sum()), 1)
 
 

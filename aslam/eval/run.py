@@ -35,6 +35,8 @@ from aslam.eval.metrics import SeenCells, ate_rmse, summarize, visited_cells
 from aslam.eval.raster import FreeSpaceRaster, RasterConfig, scene_raster
 from aslam.safety import atomic_path, atomic_write_text, check_writable, require, require_int
 from aslam.scenes.registry import BUILTIN_SCENES, SceneError, resolve_scene
+from aslam.sim.layouts import LayoutPoolConfig, is_procedural, parse_procedural
+from aslam.sim.randomize import RandomizationConfig
 from aslam.slam import MapBackend
 from aslam.uncertainty import UncertaintyConfig, u_fixed
 
@@ -177,6 +179,8 @@ def eval_env_config(base: EnvConfig, scene: str, raster: FreeSpaceRaster, opts: 
   rules, no auto-reset and the exact 'clip' action mapping (the runner feeds commands)."""
   runs = opts.runs if opts.runs is not None else default_runs(device)
   sim = dataclasses.replace(base.sim, scene=scene, num_envs=runs, seed=opts.seed, device=device, spawn_margin=opts.spawn_margin)
+  # the evaluation is nominal: no domain randomization; procedural scenes: the default generator, world i = layout i
+  sim = dataclasses.replace(sim, randomize=RandomizationConfig(), layouts=LayoutPoolConfig(redraw="cycle", clearance=opts.spawn_clearance))
   size, origin = _slam_grid(raster, base.warp_slam.resolution, opts.slam_margin)
   slam = dataclasses.replace(base.warp_slam, grid_size=size, grid_origin=origin)
   action = ActionConfig(mode="clip", v_max=base.action.v_max, w_max=base.action.w_max)
@@ -212,11 +216,23 @@ def evaluate_scene(agent, scene: str, opts: EvalOptions, starts: np.ndarray | No
   from aslam.warp_util import default_device
 
   device = opts.device or default_device()
-  raster = scene_raster(scene, opts.raster)
+  procedural = is_procedural(scene)
+  if procedural:  # one run per layout, world i = layout i, each measured against its own raster
+    from aslam.eval.procedural import procedural_rasters, procedural_starts
+    from aslam.sim.layouts import LayoutPoolConfig, bank_from_scene
+
+    layouts = bank_from_scene(scene, LayoutPoolConfig()).layouts
+    raster = procedural_rasters(layouts, opts.raster)
+    opts = dataclasses.replace(opts, runs=len(layouts))
+  else:
+    raster = scene_raster(scene, opts.raster)
   cfg = eval_env_config(agent.base_env_config(), scene, raster, opts, device)
   env = ActiveSlamEnv(cfg)
   sim, dev, n, steps = env.sim, env.device, env.num_envs, opts.steps
-  if starts is None:
+  if procedural:
+    pstarts = procedural_starts(env, opts.seed)
+    starts = pstarts if starts is None else starts
+  elif starts is None:
     starts = spawn_starts(env, n, opts.seed)
   env.reset(poses=torch.as_tensor(starts, dtype=torch.float32, device=dev))
   free_t = torch.as_tensor(raster.free, device=dev)
@@ -472,8 +488,9 @@ def eval(
   Args:
     agent: agents to evaluate: 'random', 'frontier' and/or checkpoints (a model_<k>.pt, a run folder or
       'latest'); several, space- or comma-separated.
-    scenes: comma-separated scene names (env1, env2, env3, warehouse) or MJCF paths; a built-in scene
-      that is not installed is skipped with a message.
+    scenes: comma-separated scene names (env1, env2, env3, warehouse), MJCF paths, or 'procedural:test'
+      (the 100 held-out procedural test layouts, one run per layout; 'procedural:test:N' the first N);
+      a built-in scene that is not installed is skipped with a message.
     name: results folder name under out_root; default: the agents' names joined by '-'.
     out_root: parent folder of the results.
     figures: write the PNG figures.
@@ -508,6 +525,10 @@ def eval(
   scene_list = [s.strip() for s in scenes.split(",") if s.strip()]
   ok_scenes = []
   for s in scene_list:
+    if is_procedural(s):
+      parse_procedural(s, LayoutPoolConfig())  # a bad name fails here
+      ok_scenes.append(s)
+      continue
     try:
       resolve_scene(s)
       ok_scenes.append(s)
@@ -550,7 +571,8 @@ def eval(
   header = [
     f"# aslam eval: {label}",
     "",
-    f"{date}, commit {meta['commit'] or '?'}, device {dev} ({device_name}); {n_runs} runs x up to {steps} steps per scene, seed {seed}.",
+    f"{date}, commit {meta['commit'] or '?'}, device {dev} ({device_name}); {n_runs} runs x up to {steps} steps per scene "
+    f"(procedural scenes: one run per layout), seed {seed}.",
     "Cells are 0.10 m cells of the ground-truth trajectory. Each cell: mean ± sd (best) over runs.",
   ]
   out.mkdir(parents=True, exist_ok=True)  # only now: an evaluation that fails leaves no empty folder

@@ -231,6 +231,25 @@ def test_safety_stop_and_speed_limits(policy):
     node.shutdown()
 
 
+def test_odometry_is_taken_at_the_scan_stamp(policy):
+  tr = MemoryTransport()
+  node = ExploreNode(ExploreConfig(transport="memory"), policy, tr, log=lambda s: None)
+  node.start()
+  try:
+    scan, odom = tr.publisher("/scan", M.LaserScan, SENSOR_QOS), tr.publisher("/odom", M.Odometry, SENSOR_QOS)
+    for k in range(3):
+      odom.publish(_odom(x=0.1 * k, yaw=0.2 * k, t=10.0 + 0.1 * k))
+    np.testing.assert_allclose(node.odom_at(10.05), compose(np.array([0.0, 0.0, 0.0]), 0.5 * between(np.zeros(3), np.array([0.1, 0, 0.2]))))
+    np.testing.assert_allclose(node.odom_at(99.0), [0.2, 0.0, 0.4], atol=1e-12)  # outside the buffer: the newest
+    s = _open_scan()
+    s.header.stamp = M.stamp(10.15)
+    scan.publish(s)
+    node.tick()
+    assert node.stats()["pose"][0] == pytest.approx(0.15, abs=1e-3), "the run starts at the odometry of the scan's time"
+  finally:
+    node.shutdown()
+
+
 def test_stale_odometry_stops_the_robot(policy):
   tr = MemoryTransport()
   node = ExploreNode(ExploreConfig(transport="memory", odom_timeout=0.15), policy, tr, log=lambda s: None)

@@ -7,8 +7,10 @@ policy's beams by ``aslam.ros2.convert.ScanResampler``) and the robot's odometry
 Every tick (``rate``, 10 Hz = the training's control period) with a new scan:
 
 1. the Warp SLAM (``aslam.slam.WarpSlam``, one env, CPU) integrates the scan with the odometry
-   increment since the previous scan (the first scan starts the run: the SLAM is reset at the
-   odometry pose, so the map frame coincides with the odom frame at the start);
+   increment since the previous scan, the odometry taken at the scan's stamp (interpolated
+   between the buffered odometry messages around it; the newest one when the stamps do not
+   overlap). The first scan starts the run: the SLAM is reset at the odometry pose, so the map
+   frame coincides with the odom frame at the start;
 2. U from the newest pose covariance (``aslam.uncertainty.UncertaintySignal``, the training's
    normalization; the first observation shows ``u_at_reset``, as after an env reset);
 3. the observation [ranges, yaw, U] (``aslam.env.env.policy_observation``; yaw = odometry yaw +
@@ -33,6 +35,7 @@ import math
 import signal
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Annotated, Literal
@@ -46,6 +49,7 @@ from aslam.ros2.convert import (
   MalformedMessage,
   ScanResampler,
   between,
+  compose,
   map_to_odom,
   occupancy_grid,
   odometry_pose,
@@ -165,6 +169,7 @@ class ExploreNode:
     self._lock = threading.Lock()
     self._pub_lock = threading.Lock()
     self._scan, self._odom = _Input(), _Input()
+    self._odom_hist: deque[tuple[float, np.ndarray]] = deque(maxlen=100)
     self._stop = threading.Event()
     self._watchdog: threading.Thread | None = None
     self.counts: dict[str, int] = {
@@ -269,6 +274,22 @@ class ExploreNode:
       slot.value, slot.stamp, slot.arrival = value, stamp, time.monotonic()
       slot.seq += 1
       self.counts[counter] += 1
+      if slot is self._odom:
+        self._odom_hist.append((stamp, value))
+
+  def odom_at(self, t: float) -> np.ndarray:
+    """The odometry pose at stamp ``t``: interpolated between the two buffered odometry messages
+    around it (the last 2 s), else the newest one (``t`` outside the buffer or stamps unset)."""
+    with self._lock:
+      hist = list(self._odom_hist)
+      newest = self._odom.value
+    if t > 0 and len(hist) >= 2 and hist[0][0] <= t <= hist[-1][0]:
+      for (t0, p0), (t1, p1) in zip(hist, hist[1:]):
+        if t0 <= t <= t1:
+          a = 0.0 if t1 <= t0 else (t - t0) / (t1 - t0)
+          d = between(p0, p1)
+          return compose(p0, a * d)
+    return newest
 
   # --- watchdog and commands --------------------------------------------------------------
 
@@ -316,7 +337,6 @@ class ExploreNode:
       now = time.monotonic()
       stale = self._is_stale(now)
       scan, scan_stamp, seq = self._scan.value, self._scan.stamp, self._scan.seq
-      odom = self._odom.value
     if stale:
       if not self._stale:
         self._stale = True
@@ -328,6 +348,7 @@ class ExploreNode:
       self.publish_cmd(*self.last_cmd, fresh_only=True)
       return
     self._last_seq = seq
+    odom = self.odom_at(scan_stamp)  # the odometry when the scan was taken
     pol = self.policy
     if self._slam is None:  # the run starts: map frame = odom frame at this pose
       self._slam = self._make_slam(odom)

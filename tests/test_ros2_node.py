@@ -246,6 +246,8 @@ def test_odometry_is_taken_at_the_scan_stamp(policy):
     scan.publish(s)
     node.tick()
     assert node.stats()["pose"][0] == pytest.approx(0.15, abs=1e-3), "the run starts at the odometry of the scan's time"
+    x0, y0 = node._slam.grid_origin
+    assert node._slam.logodds.shape[1:] == (200, 200) and x0 == pytest.approx(0.15 - 10.0) and y0 == pytest.approx(-10.0), "centred on the start"
   finally:
     node.shutdown()
 

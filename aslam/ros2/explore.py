@@ -107,6 +107,9 @@ class ExploreConfig:
   """Yaw of the scan frame in the base frame (rad), for a lidar mounted rotated."""
   allow_partial_fov: bool = False
   """Accept scans narrower than the policy's field of view (uncovered beams read no return); else they are dropped."""
+  grid_size: tuple[int, int] | None = None
+  """SLAM grid cells (rows along y, columns along x), centred on the start pose; None: the policy's
+  (200 x 200 cells of 0.1 m, a 20 m square). The SLAM maps nothing outside it."""
   lidar_mount: tuple[float, float, float] | None = None
   """Lidar position in the base frame (m); None: the training robot's (TurtleBot3 Burger, x -0.032, z 0.182)."""
   transport: Literal["cyclone", "rclpy", "auto", "memory"] = "cyclone"
@@ -126,6 +129,8 @@ class ExploreConfig:
         raise ValueError(f"{name} must be >= 0, got {v}")
     if self.stop_distance < 0 or self.stop_half_angle < 0:
       raise ValueError("stop_distance and stop_half_angle must be >= 0")
+    if self.grid_size is not None and (len(self.grid_size) != 2 or min(self.grid_size) < 8):
+      raise ValueError(f"grid_size must be (rows, cols) of at least 8 cells each, got {self.grid_size}")
     if self.map_every < 1:
       raise ValueError(f"map_every must be >= 1, got {self.map_every}")
     if self.odom_source not in ("topic", "tf"):
@@ -203,6 +208,8 @@ class ExploreNode:
     from aslam.slam import WarpSlam
 
     scfg = self.policy.slam
+    if self.cfg.grid_size is not None:
+      scfg = replace(scfg, grid_size=tuple(int(v) for v in self.cfg.grid_size))
     if center is not None:
       h, w = scfg.grid_size
       scfg = replace(scfg, grid_origin=(float(center[0]) - 0.5 * w * scfg.resolution, float(center[1]) - 0.5 * h * scfg.resolution))

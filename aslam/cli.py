@@ -28,6 +28,11 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "Write the results page (tables beside the paper, curves, maps, training curves) from eval and train folders.",
   ),
   "plot-training": ("aslam.eval.figures", "plot_training", "Plot training curves from a tensorboard run directory."),
+  "soak": (
+    "aslam.soak",
+    "soak",
+    "Soak the env with random and full-speed actions (4096 envs, 1e7 env-steps per mode): NaN/Inf, overflow and memory checks.",
+  ),
   "validate": ("aslam.validate.report", "validate", "Validate the Warp SLAM against gtsam; write a markdown report."),
   "ros2 explore": (
     "aslam.ros2.explore",

@@ -1,4 +1,5 @@
-"""Benchmarks that print tables: ``aslam bench --what sim|slam|accuracy|all``.
+"""Benchmarks that print tables: ``aslam bench --what sim|slam|accuracy|learner|scaling|floor|all``;
+``--compare OLD.json`` prints them beside an earlier run's (``aslam.perf.compare``).
 
 Every stage is timed as its own captured CUDA graph (or a plain launch sequence on the
 CPU): warm-up replays first, then ``repeats`` batches of ``reps`` replays, each batch timed
@@ -93,18 +94,18 @@ def _sim_variants() -> dict[str, dict]:
   }
 
 
-def bench_sim(sizes, scene: str, device: str, variants: list[str], reps: int) -> list[_Row]:
+def bench_sim(sizes, scene: str, device: str, variants: list[str], reps: int, repeats: int = 5) -> list[_Row]:
   from aslam.sim import SimConfig
 
   presets = _sim_variants()
   rows = []
   for n in sizes:
     for name in variants:
-      rows += _bench_sim_variant(replace(SimConfig(scene=scene, num_envs=n, device=device), **presets[name]), name, reps)
+      rows += _bench_sim_variant(replace(SimConfig(scene=scene, num_envs=n, device=device), **presets[name]), name, reps, repeats)
   return rows
 
 
-def _bench_sim_variant(cfg, name: str, reps: int) -> list[_Row]:
+def _bench_sim_variant(cfg, name: str, reps: int, repeats: int = 5) -> list[_Row]:
   """Physics, lidar and the whole sim step of one configuration (the sim is freed on return)."""
   from aslam.sim import BatchSim
 
@@ -112,7 +113,7 @@ def _bench_sim_variant(cfg, name: str, reps: int) -> list[_Row]:
   n, device = cfg.num_envs, sim.device
   _drive(sim, 20)
   sim.check()
-  rows = [_Row(stage, n, name, time_stage(fn, device, reps)) for stage, fn in sim.timing_stages().items()]
+  rows = [_Row(stage, n, name, time_stage(fn, device, reps, repeats)) for stage, fn in sim.timing_stages().items()]
   sim.check()
   print(f"  done N={n} {name}: max contacts in a substep {sim.max_contacts_seen}", flush=True)
   return rows
@@ -127,7 +128,7 @@ SLAM_VARIANTS = {
 """Named SlamConfig overrides compared by ``bench --what slam``."""
 
 
-def bench_slam(sizes, scene: str, device: str, reps: int, variants=("anchor",)) -> list[_Row]:
+def bench_slam(sizes, scene: str, device: str, reps: int, variants=("anchor",), repeats: int = 5) -> list[_Row]:
   from aslam.sim import BatchSim, SimConfig
   from aslam.slam import SlamConfig, WarpSlam
 
@@ -141,7 +142,7 @@ def bench_slam(sizes, scene: str, device: str, reps: int, variants=("anchor",)) 
         _drive(sim, 1)
         slam.step(sim.ranges, sim.odom)
       for name, fn in slam.timing_stages(sim.ranges, sim.odom).items():
-        rows.append(_Row(name, n, variant, time_stage(fn, device, reps)))
+        rows.append(_Row(name, n, variant, time_stage(fn, device, reps, repeats)))
       print(f"  done N={n} {variant}", flush=True)
       del sim, slam
   return rows
@@ -210,11 +211,12 @@ def lagged_correlation(err: np.ndarray, u: np.ndarray, max_lag: int = 50) -> tup
 
 
 def bench(
-  what: Literal["sim", "slam", "accuracy", "all"] = "all",
+  what: Literal["sim", "slam", "accuracy", "learner", "scaling", "floor", "all", "none"] = "all",
   sizes: tuple[int, ...] | None = None,
   scene: str = "env1",
   device: str | None = None,
   reps: int = 20,
+  repeats: int = 5,
   sim_variants: tuple[str, ...] = (
     "5 substeps, mesh lidar",
     "2 substeps, mesh lidar",
@@ -222,28 +224,59 @@ def bench(
     "5 substeps, sap_tile broadphase",
   ),
   slam_variants: tuple[str, ...] = ("anchor", "marginalize", "anchor, nearest coarse"),
-  accuracy_envs: int = 64,
+  accuracy_envs: int | None = None,
+  accuracy_steps: int | None = None,
+  learner_variants: tuple[str, ...] | None = None,
+  learner_steps: int = 64,
+  learner_mini_batches: int = 4,
+  scaling_steps: int = 32,
+  scaling_budget_s: float = 0.0,
   out: Path | None = None,
+  compare: Path | None = None,
+  load: Path | None = None,
 ) -> None:
   """Prints benchmark tables.
 
   Args:
-    what: 'sim', 'slam', 'accuracy' or 'all'.
-    sizes: numbers of envs; default 1024, 4096, 8192, 16384 on CUDA, 4 and 16 on the CPU.
+    what: 'sim', 'slam', 'accuracy', 'learner' (PPO update and policy step variants,
+      aslam.perf.learner), 'scaling' (env-steps/s and memory per env for each size, one process
+      per size, aslam.perf.scaling), 'floor' (bytes and FLOPs per env-step of each stage,
+      aslam.perf.floor; no timing), 'all' (sim, slam, accuracy, learner) or 'none' (with --load).
+    sizes: numbers of envs; default 1024, 4096, 8192, 16384 on CUDA (scaling: up to 32768), 4 and 16 on the CPU.
     scene: scene name or MJCF path.
     device: warp device (default: CUDA if present).
     reps: replays per timed batch.
+    repeats: timed batches per stage (the median is reported).
     sim_variants: simulator variants to compare.
     slam_variants: SLAM variants to compare (keys of ``SLAM_VARIANTS``); the accuracy run covers each.
-    accuracy_envs: envs for the SLAM accuracy run.
-    out: optional JSON file for the raw numbers.
+    accuracy_envs: envs for the SLAM accuracy run (default 64 on CUDA, the largest size on the CPU).
+    accuracy_steps: steps of the accuracy run (default 600 on CUDA, 60 on the CPU).
+    learner_variants: keys of ``aslam.perf.learner.LEARNER_VARIANTS`` (default: all but compile on
+      CUDA, the default and the exact variants on the CPU).
+    learner_steps: rollout steps per env of the learner benchmark.
+    learner_mini_batches: mini-batches per epoch of the learner benchmark.
+    scaling_steps: rollout steps per env of the scaling benchmark's PPO iterations.
+    scaling_budget_s: start no further size after this many seconds (0: no limit).
+    out: optional JSON file for the raw numbers (what --compare and --load read).
+    compare: an earlier run's JSON: print this run's tables beside it (ratio old / new time).
+    load: compare this JSON instead of running anything (with --compare).
   """
+  from aslam.perf.compare import compare_results, format_comparison, load_results
+  from aslam.perf.learner import LEARNER_VARIANTS
   from aslam.safety import check_writable, require, require_int
   from aslam.warp_util import default_device
 
-  require(what in ("sim", "slam", "accuracy", "all"), f"--what must be sim, slam, accuracy or all, got {what!r}")
+  whats = ("sim", "slam", "accuracy", "learner", "scaling", "floor", "all", "none")
+  require(what in whats, f"--what must be one of {', '.join(whats)}, got {what!r}")
   require_int("--reps", reps)
-  require_int("--accuracy-envs", accuracy_envs)
+  require_int("--repeats", repeats)
+  require_int("--accuracy-envs", accuracy_envs, allow_none=True)
+  require_int("--accuracy-steps", accuracy_steps, allow_none=True)
+  require_int("--learner-steps", learner_steps)
+  require_int("--learner-mini-batches", learner_mini_batches)
+  require_int("--scaling-steps", scaling_steps)
+  for v in learner_variants or ():
+    require(v in LEARNER_VARIANTS, f"--learner-variants: unknown variant {v!r}; known: {', '.join(LEARNER_VARIANTS)}")
   for n in sizes or ():
     require_int("--sizes", n)
   for v in sim_variants:
@@ -252,15 +285,23 @@ def bench(
     require(v in SLAM_VARIANTS, f"--slam-variants: unknown variant {v!r}; known: {', '.join(SLAM_VARIANTS)}")
   if out is not None:
     check_writable(out, "--out", is_file=True)
+  old = load_results(compare) if compare is not None else None  # a bad file fails before any work
+  if load is not None:
+    require(old is not None, "--load compares a results file: give --compare OLD.json too")
+    new = load_results(load)
+    print(format_comparison(compare_results(new, old), new, old))
+    return
+  require(what != "none", "--what none only makes sense with --load NEW.json --compare OLD.json")
   wp.config.quiet = True
   device = device or default_device()
+  cuda = device.startswith("cuda")
   if sizes is None:
-    sizes = (1024, 4096, 8192, 16384) if device.startswith("cuda") else (4, 16)
+    sizes = ((1024, 4096, 8192, 16384, 32768) if what == "scaling" else (1024, 4096, 8192, 16384)) if cuda else (4, 16)
   name = wp.get_device(device).name
   print(f"device: {device} ({name}), warp {wp.__version__}, torch {torch.__version__}, date {time.strftime('%Y-%m-%d')}")
-  results = {"device": name, "date": time.strftime("%Y-%m-%d")}
+  results: dict = {"device": name, "date": time.strftime("%Y-%m-%d")}
   if what in ("sim", "all"):
-    rows = bench_sim(sizes, scene, device, list(sim_variants), reps)
+    rows = bench_sim(sizes, scene, device, list(sim_variants), reps, repeats)
     _print_table(f"simulator ({scene}; per-world layout variants: procedural)", rows)
     base, per = "2 substeps, mesh lidar", "2 substeps, per-world layouts"
     for n in sizes:
@@ -270,15 +311,17 @@ def bench(
         print(f"per-world layouts / single scene ({scene}) sim-step throughput at N={n}: {b[0].steps_per_s / a[0].steps_per_s:.1%} (target >= 70 %)")
     results["sim"] = [r.__dict__ for r in rows]
   if what in ("slam", "all"):
-    rows = bench_slam(sizes, scene, device, reps, variants=slam_variants)
+    rows = bench_slam(sizes, scene, device, reps, variants=slam_variants, repeats=repeats)
     _print_table(f"Warp SLAM ({scene})", rows)
     results["slam"] = [r.__dict__ for r in rows]
   if what in ("accuracy", "all"):
     from aslam.slam import SlamConfig
 
     results["accuracy"] = {}
+    acc_n = accuracy_envs or (64 if cuda else max(sizes))
+    acc_steps = accuracy_steps or (600 if cuda else 60)
     for name in slam_variants:
-      acc = slam_accuracy(scene, device, n=accuracy_envs, slam_cfg=SlamConfig(**SLAM_VARIANTS[name]))
+      acc = slam_accuracy(scene, device, n=acc_n, steps=acc_steps, slam_cfg=SlamConfig(**SLAM_VARIANTS[name]))
       print(
         f"\nSLAM accuracy [{name}] ({scene}, {acc['envs']} envs without collision, {acc['steps']} steps, wander policy): "
         f"ATE RMSE {acc['ate_rmse_m']:.4f} m, Pearson corr(error, U shifted by {acc['best_lag']} steps) = {acc['pearson']:.3f}, "
@@ -286,8 +329,32 @@ def bench(
         flush=True,
       )
       results["accuracy"][name] = acc
+  if what in ("learner", "all"):
+    from aslam.perf.learner import DEFAULT_VARIANTS, bench_learner, format_learner
+
+    variants = learner_variants or (DEFAULT_VARIANTS if cuda else ("rsl-rl", "exact (graph + sync-free)"))
+    rows = bench_learner(sizes, learner_steps, variants, device, repeats=min(repeats, 3), num_mini_batches=learner_mini_batches)
+    print(f"\nlearner (PPO + GRU, {learner_steps} steps per env, {learner_mini_batches} mini-batches, FakeEnv)\n" + format_learner(rows))
+    results["learner"] = rows
+  if what == "scaling":
+    from aslam.perf.scaling import bench_scaling, format_scaling
+
+    deadline = time.time() + scaling_budget_s if scaling_budget_s > 0 else None
+    res = bench_scaling(sizes, scene, device, steps_per_env=scaling_steps, reps=reps, deadline=deadline)
+    print(f"\nscaling ({scene})\n" + format_scaling(res))
+    results["scaling"] = res["rows"]
+    results["scaling_mem"] = res["mem"]
+    results["scaling_stopped"] = res["stopped"]
+  if what == "floor":
+    from aslam.perf.floor import floor_table, format_floor
+
+    rows = floor_table()
+    print("\n" + format_floor(rows))
+    results["floor"] = rows
   if out is not None:
     from aslam.safety import atomic_write_text
 
     out.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out, json.dumps(results, indent=1))
+    atomic_write_text(out, json.dumps(results, indent=1, default=float))
+  if old is not None:
+    print("\n" + format_comparison(compare_results(results, old), results, old))

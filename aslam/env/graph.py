@@ -60,7 +60,8 @@ class GraphedEnvStep:
   def step(self, actions: torch.Tensor):
     """One control step (captured on the second call on CUDA); returns env.step's tuple."""
     self.actions.copy_(actions)
-    if self.capture and self.graph is None and self.steps > 0:
+    prof = self.env.stage_times is not None  # profiling syncs inside the step: never capture then
+    if self.capture and self.graph is None and self.steps > 0 and not prof:
       try:
         self._capture()
       except Exception as e:  # keep training eagerly, and say why (benchmarks report it)
@@ -68,7 +69,10 @@ class GraphedEnvStep:
         self.capture_error = f"{type(e).__name__}: {e}"
         print(f"GraphedEnvStep: capture failed, stepping eagerly ({self.capture_error})", flush=True)
     if self.graph is not None:
+      t0 = self.env._tick(None, 0.0) if prof else 0.0
       self.graph.replay()
+      if prof:  # one stage: the whole captured step
+        self.env._tick("step (graph)", t0)
     else:
       self._step()
     self.steps += 1

@@ -151,7 +151,11 @@ def benchmark_throughput(cfg: TrainConfig, iterations: int = 3, warmup: int = 1,
     "slam": cfg.env.slam,
     "env_steps_per_s": steps / wall,
     "seconds_per_iteration": wall / iterations,
+    "fast": to_dict(cfg.fast),
   }
+  for name, part in (("graph_policy", runner._policy_step), ("graph_env", runner._env_step)):
+    if part is not None and part.capture_error:
+      out[f"{name}_capture_error"] = part.capture_error
   if profile:
     env.stage_times = {}
     runner.learn(iterations, profile=True)
@@ -172,6 +176,9 @@ def format_benchmark(r: dict[str, Any]) -> str:
     f"train throughput: {r['num_envs']} envs x {r['steps_per_env']} steps, {r['iterations']} iterations on {r['device']} (slam {r['slam']})",
     f"end to end: {r['env_steps_per_s']:,.0f} env-steps/s ({r['seconds_per_iteration']:.2f} s per iteration)",
   ]
+  on = [k for k, v in (r.get("fast") or {}).items() if v]
+  if on:
+    lines.insert(1, f"fast: {', '.join(on)}" + "".join(f"; {k}: {v}" for k, v in r.items() if k.endswith("_capture_error")))
   if "stages_us_per_step" in r:
     lines.append(f"profiled (synchronized per stage): {r['profiled_env_steps_per_s']:,.0f} env-steps/s")
     lines.append(f"{'stage':<16}{'us per step':>14}{'share':>9}{'env-steps/s alone':>20}")

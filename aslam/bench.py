@@ -124,6 +124,16 @@ SLAM_VARIANTS = {
   "marginalize": {"mode": "marginalize"},
   "anchor, nearest coarse": {"mode": "anchor", "coarse_lookup": "nearest"},
   "anchor, per-env block 256": {"mode": "anchor", "per_env_block_dim": 256},
+  # issue 15: the gradient match covariance with odometry noise calibrated to the simulator's
+  # (1.5x BatchSim's default), with and without the map-variance term (docs/slam.md)
+  "gradient covariance": {"mode": "anchor", "match_covariance": "gradient", "odom_sd": (0.0015, 0.03, 0.0015, 0.03)},
+  "gradient + map variance": {
+    "mode": "anchor",
+    "match_covariance": "gradient",
+    "odom_sd": (0.0015, 0.03, 0.0015, 0.03),
+    "match_inflation": 4.0,
+    "map_var_scale": 5.0,
+  },
 }
 """Named SlamConfig overrides compared by ``bench --what slam``."""
 
@@ -231,6 +241,10 @@ def bench(
   learner_mini_batches: int = 4,
   scaling_steps: int = 32,
   scaling_budget_s: float = 0.0,
+  accuracy_scenes: tuple[str, ...] = ("env1", "env2", "env3", "warehouse"),
+  accuracy_drivers: tuple[str, ...] = ("wander", "frontier", "policy", "random"),
+  accuracy_policy: str = "env1_uncertainty",
+  accuracy_corridor: bool = True,
   out: Path | None = None,
   compare: Path | None = None,
   load: Path | None = None,
@@ -251,6 +265,10 @@ def bench(
     slam_variants: SLAM variants to compare (keys of ``SLAM_VARIANTS``); the accuracy run covers each.
     accuracy_envs: envs for the SLAM accuracy run (default 64 on CUDA, the largest size on the CPU).
     accuracy_steps: steps of the accuracy run (default 600 on CUDA, 60 on the CPU).
+    accuracy_scenes: scenes of the accuracy run.
+    accuracy_drivers: driving styles of the accuracy run (wander, frontier, policy, random).
+    accuracy_policy: the checkpoint of the 'policy' driver (a shipped name or a path).
+    accuracy_corridor: also run the straight-corridor case.
     learner_variants: keys of ``aslam.perf.learner.LEARNER_VARIANTS`` (default: all but compile on
       CUDA, the default and the exact variants on the CPU).
     learner_steps: rollout steps per env of the learner benchmark.
@@ -315,20 +333,32 @@ def bench(
     _print_table(f"Warp SLAM ({scene})", rows)
     results["slam"] = [r.__dict__ for r in rows]
   if what in ("accuracy", "all"):
+    # ATE, NEES and corr(error, U) per scene x driver x SLAM variant (the protocol of
+    # aslam.validate.consistency, docs/validation.md "Covariance consistency")
     from aslam.slam import SlamConfig
+    from aslam.validate.consistency import consistency_table
 
-    results["accuracy"] = {}
     acc_n = accuracy_envs or (64 if cuda else max(sizes))
     acc_steps = accuracy_steps or (600 if cuda else 60)
-    for name in slam_variants:
-      acc = slam_accuracy(scene, device, n=acc_n, steps=acc_steps, slam_cfg=SlamConfig(**SLAM_VARIANTS[name]))
-      print(
-        f"\nSLAM accuracy [{name}] ({scene}, {acc['envs']} envs without collision, {acc['steps']} steps, wander policy): "
-        f"ATE RMSE {acc['ate_rmse_m']:.4f} m, Pearson corr(error, U shifted by {acc['best_lag']} steps) = {acc['pearson']:.3f}, "
-        f"mean U {acc['mean_u']:.3f}",
-        flush=True,
-      )
-      results["accuracy"][name] = acc
+    variants = {name: SlamConfig(**SLAM_VARIANTS[name]) for name in slam_variants}
+    table = consistency_table(
+      scenes=accuracy_scenes,
+      drivers=accuracy_drivers,
+      variants=variants,
+      n=acc_n,
+      steps=acc_steps,
+      device=device,
+      policy=accuracy_policy,
+      with_corridor=accuracy_corridor,
+      log=lambda m: print(m, flush=True),
+    )
+    # one entry per scene/driver/variant, with the keys --compare reads (envs, ate_rmse_m, mean_u)
+    results["accuracy"] = {
+      f"{Path(r['scene']).stem}/{r['driver']}/{r['variant']}": {"envs": r["runs"], "ate_rmse_m": r["ate_m"], "mean_u": r["mean_u_fixed"], **r}
+      for r in table["rows"]
+    }
+    if "corridor" in table:
+      results["accuracy_corridor"] = table["corridor"]
   if what in ("learner", "all"):
     from aslam.perf.learner import DEFAULT_VARIANTS, bench_learner, format_learner
 

@@ -320,14 +320,20 @@ def upgrade_legacy(cls: type, data: dict[str, Any]) -> dict[str, Any]:
 
 def from_dict(cls: type, data: dict[str, Any]) -> Any:
   """Rebuilds a (nested, frozen) dataclass from ``to_dict`` output (or an older layout, see
-  ``upgrade_legacy``); lists become tuples, unknown keys are refused."""
+  ``upgrade_legacy``); lists become tuples, unknown keys are refused.
+
+  A field that ``data`` lacks takes the value in the class's ``LEGACY`` mapping (a ``ClassVar``)
+  where it has one, else its default: a checkpoint written before the field existed was trained
+  with the legacy behaviour, which a later default may no longer be (``SlamConfig.LEGACY``).
+  """
   data = upgrade_legacy(cls, data)
   hints = typing.get_type_hints(cls)
   names = {f.name for f in dataclasses.fields(cls)}
   unknown = set(data) - names
   if unknown:
     raise ValueError(f"{cls.__name__}: unknown fields {sorted(unknown)}")
-  kwargs = {}
+  legacy = getattr(cls, "LEGACY", None) or {}
+  kwargs = {k: v for k, v in legacy.items() if k in names and k not in data}
   for name, value in data.items():
     t = hints[name]
     if dataclasses.is_dataclass(t) and isinstance(value, dict):

@@ -163,3 +163,48 @@ def clear_map_kernel(mask_in: wp.array[int], logodds_out: wp.array3d[float]):
     return
   for j in range(logodds_out.shape[2]):
     logodds_out[e, i, j] = 0.0
+
+
+@wp.kernel
+def map_variance_kernel(
+  # Model:
+  angles: wp.array[float],
+  mount: wp.vec3,
+  rmin: float,
+  rmax: float,
+  origin: wp.vec2,
+  res: float,
+  hit: float,
+  # Data in:
+  ranges_in: wp.array2d[float],
+  pose_in: wp.array[wp.vec3d],
+  cov_in: wp.array[wp.mat33d],
+  weight_in: wp.array[float],
+  logodds_in: wp.array3d[float],
+  # Data in/out:
+  mapvar_io: wp.array3d[float],
+):
+  """The map's own position uncertainty (``SlamConfig.map_var_scale > 0``), after ``integrate_kernel``:
+  each hit cell's variance moves towards the position variance of the pose that mapped it,
+  v = (Sigma_xx + Sigma_yy) / 2, by the hit's share of the cell's evidence,
+  mapvar += a (v - mapvar) with a = w hit / max(l, w hit). Concurrent hits on one cell blend in
+  some order (an estimate, not a sum)."""
+  e, b = wp.tid()
+  w = weight_in[e]
+  r = ranges_in[e, b]
+  if w <= 0.0 or not (r > rmin and r < rmax):
+    return
+  p = pose_in[e]
+  th = float(p[2])
+  o = lidar_origin(float(p[0]), float(p[1]), th, mount)
+  a = th + angles[b]
+  ex = int(wp.floor((o[0] + r * wp.cos(a) - origin[0]) / res))
+  ey = int(wp.floor((o[1] + r * wp.sin(a) - origin[1]) / res))
+  if ex < 0 or ey < 0 or ex >= logodds_in.shape[2] or ey >= logodds_in.shape[1]:
+    return
+  c = cov_in[e]
+  v = 0.5 * float(c[0, 0] + c[1, 1])
+  inc = w * hit
+  alpha = wp.clamp(inc / wp.max(logodds_in[e, ey, ex], inc), 0.0, 1.0)
+  m = mapvar_io[e, ey, ex]
+  mapvar_io[e, ey, ex] = m + alpha * (v - m)

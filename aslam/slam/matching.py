@@ -279,3 +279,114 @@ def refine_select_kernel(
   )
   st = stats_io[e]
   stats_io[e] = wp.vec3(wp.max(st[0], sbest), st[1], st[2])
+
+
+@wp.func
+def occupancy_gradient(logodds: wp.array3d[float], e: int, gx: float, gy: float) -> wp.vec2:
+  """Gradient of the bilinear occupancy probability (``occupancy``) w.r.t. grid coordinates
+  (per cell), counting only cell pairs across a wall's surface (one free, one occupied: ``_edge``);
+  zero outside the grid and where one of the four cells is unknown (|l| <= 0.1). The edge between a
+  mapped wall and the unmapped cells beyond its end, or between wall cells of different evidence,
+  is no wall: in a corridor it would pretend to observe the along-corridor position."""
+  fx = gx - 0.5
+  fy = gy - 0.5
+  ix = int(wp.floor(fx))
+  iy = int(wp.floor(fy))
+  tx = fx - float(ix)
+  ty = fy - float(iy)
+  h = logodds.shape[1]
+  w = logodds.shape[2]
+  if ix < 0 or iy < 0 or ix + 1 >= w or iy + 1 >= h:
+    return wp.vec2(0.0, 0.0)
+  l00 = logodds[e, iy, ix]
+  l01 = logodds[e, iy, ix + 1]
+  l10 = logodds[e, iy + 1, ix]
+  l11 = logodds[e, iy + 1, ix + 1]
+  if wp.min(wp.min(wp.abs(l00), wp.abs(l01)), wp.min(wp.abs(l10), wp.abs(l11))) <= 0.1:
+    return wp.vec2(0.0, 0.0)
+  p00 = 1.0 / (1.0 + wp.exp(-l00))
+  p01 = 1.0 / (1.0 + wp.exp(-l01))
+  p10 = 1.0 / (1.0 + wp.exp(-l10))
+  p11 = 1.0 / (1.0 + wp.exp(-l11))
+  return wp.vec2(
+    (1.0 - ty) * _edge(l00, l01, p01 - p00) + ty * _edge(l10, l11, p11 - p10),
+    (1.0 - tx) * _edge(l00, l10, p10 - p00) + tx * _edge(l01, l11, p11 - p01),
+  )
+
+
+@wp.func
+def _edge(la: float, lb: float, dp: float) -> float:
+  """A cell pair's occupancy difference where it crosses a wall's surface (one free, one occupied),
+  else 0: two occupied cells of different evidence along a wall are no wall edge."""
+  if la * lb < 0.0:
+    return dp
+  return 0.0
+
+
+@wp.kernel
+def gradient_information_kernel(
+  # Model:
+  angles: wp.array[float],
+  mount: wp.vec3,
+  stride: int,
+  rmin: float,
+  rmax: float,
+  origin: wp.vec2,
+  inv_res: float,
+  grad_min: float,
+  # Data in:
+  logodds_in: wp.array3d[float],
+  mapvar_in: wp.array3d[float],
+  ranges_in: wp.array2d[float],
+  best_in: wp.array[wp.vec3d],
+  # Data out:
+  info_out: wp.array[wp.mat33d],
+  count_out: wp.array[int],
+  mapvar_out: wp.array[wp.float64],
+):
+  """Point-to-wall information of the matched scan (``match_covariance='gradient'``): at the best
+  pose, every used beam whose endpoint sees an occupancy gradient of at least ``grad_min`` (per
+  cell) contributes j j' with j = (n_x, n_y, n . perp(p - t)) (world frame), n the unit gradient
+  (the wall's normal), p the endpoint, t the pose's position: the Gauss-Newton information of unit
+  point-to-wall residuals. Endpoints on flat map (free, unknown, the inside of a wall) carry no
+  direction. ``count_out``: the contributing endpoints. ``mapvar_out``: the mean map variance
+  (``grid.map_variance_kernel``) of the cells holding the contributing endpoints that the map
+  holds as occupied (0 when ``mapvar_in`` has no cells: the term is off)."""
+  e = wp.tid()
+  c = best_in[e]
+  x = float(c[0])
+  y = float(c[1])
+  th = float(c[2])
+  o = lidar_origin(x, y, th, mount)
+  h = wp.mat33d()
+  m = int(0)
+  track = mapvar_in.shape[1] > 1
+  vsum = float(0.0)
+  vn = int(0)
+  for b in range(0, angles.shape[0], stride):
+    r = ranges_in[e, b]
+    if r > rmin and r < rmax:
+      a = th + angles[b]
+      px = o[0] + r * wp.cos(a)
+      py = o[1] + r * wp.sin(a)
+      g = occupancy_gradient(logodds_in, e, (px - origin[0]) * inv_res, (py - origin[1]) * inv_res)
+      gn = wp.length(g)
+      if gn >= grad_min:
+        nx = g[0] / gn
+        ny = g[1] / gn
+        j = wp.vec3d(wp.float64(nx), wp.float64(ny), wp.float64(-nx * (py - y) + ny * (px - x)))
+        h += wp.outer(j, j)
+        m += 1
+        if track:
+          cx = int(wp.floor((px - origin[0]) * inv_res))
+          cy = int(wp.floor((py - origin[1]) * inv_res))
+          if cx >= 0 and cy >= 0 and cx < logodds_in.shape[2] and cy < logodds_in.shape[1]:
+            if logodds_in[e, cy, cx] > 0.0:
+              vsum += mapvar_in[e, cy, cx]
+              vn += 1
+  info_out[e] = h
+  count_out[e] = m
+  mv = wp.float64(0.0)
+  if vn > 0:
+    mv = wp.float64(vsum / float(vn))
+  mapvar_out[e] = mv

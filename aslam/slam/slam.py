@@ -27,7 +27,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 import torch
@@ -89,6 +89,28 @@ class SlamConfig:
   window) counts as unobserved by the scan (a featureless corridor)."""
   unobserved_var: float = 100.0
   """Variance given to the match along an unobserved direction (m^2 or rad^2: no information)."""
+  match_covariance: str = "spread"
+  """How a match's covariance is made: 'spread' (default; the release's, and what checkpoints without
+  this field were trained with): sd(q) ranges plus the coarse candidates' spread; 'gradient'
+  (docs/slam.md "Gradient covariance", measured but not the default): the point-to-wall information
+  of the matched endpoints from the map's occupancy gradient, scaled by the quality, with a
+  featureless direction left to odometry. Use it with a calibrated ``odom_sd`` (bench variant
+  'gradient covariance')."""
+  match_sd: float = 0.05
+  """'gradient': sd (m) of one endpoint's point-to-wall residual."""
+  match_inflation: float = 10.0
+  """'gradient': variance factor on the match for the correlation of matches against the SLAM's own
+  map (every match of the window sees the same map)."""
+  gradient_min: float = 0.1
+  """'gradient': smallest occupancy gradient (probability per cell) at which an endpoint sees a wall."""
+  degenerate_ratio: float = 0.1
+  map_var_scale: float = 0.0
+  """'gradient': a match's xy covariance gains this times the map's own position variance where the
+  scan landed (each cell keeps the position variance of the poses that mapped it, weighted by their
+  evidence); > 0 adds an (N, H, W) float32 array. Scale about the window (every match of the window
+  sees the same map). 0: off."""
+  """'gradient': the xy information's eigenvalue ratio below which its weak direction counts as not
+  observed by the scan (a featureless corridor): no information there, the prediction's value kept."""
   sd_xy: tuple[float, float] = (0.1, 0.6)
   """Scan-match sd in x, y (m) at quality 1 and 0."""
   sd_th: tuple[float, float] = (0.2, 1.1)
@@ -106,6 +128,10 @@ class SlamConfig:
   """CUDA threads per block of the one-thread-per-env kernels (advance, candidate selection,
   Gauss-Newton, covariance); see ``aslam.warp_util.PER_ENV_BLOCK_DIM``. Ignored on the CPU."""
   capture_graph: bool = True
+
+  LEGACY: ClassVar[dict[str, Any]] = {"match_covariance": "spread", "map_var_scale": 0.0}
+  """Values for fields that a stored configuration lacks (``aslam.rl.config.from_dict``): a checkpoint
+  written before a field existed was trained with this behaviour, not with the field's new default."""
 
 
 @wp.func
@@ -219,6 +245,119 @@ def _finalize_match_kernel(
   meas_ok_out[e, n - 1] = 1
 
 
+@wp.func
+def _weak_xy_direction(h: wp.mat33d) -> wp.vec3d:
+  """(v_x, v_y, lambda_min / lambda_max) of the xy block of a symmetric information matrix: the unit
+  eigenvector of its smaller eigenvalue and the eigenvalue ratio (closed form for 2x2)."""
+  a = h[0, 0]
+  b = h[0, 1]
+  d = h[1, 1]
+  half_tr = wp.float64(0.5) * (a + d)
+  disc = wp.sqrt(wp.max(wp.float64(0.25) * (a - d) * (a - d) + b * b, wp.float64(0.0)))
+  l1 = half_tr + disc
+  l2 = half_tr - disc
+  # eigenvector of l2: (b, l2 - a), or an axis when b is 0
+  vx = b
+  vy = l2 - a
+  if wp.abs(b) < wp.float64(1.0e-12) * (wp.abs(a) + wp.abs(d) + wp.float64(1.0e-30)):
+    vx = wp.float64(1.0)
+    vy = wp.float64(0.0)
+    if d < a:
+      vx = wp.float64(0.0)
+      vy = wp.float64(1.0)
+  nrm = wp.sqrt(vx * vx + vy * vy)
+  ratio = wp.float64(0.0)
+  if l1 > wp.float64(0.0):
+    ratio = wp.max(l2, wp.float64(0.0)) / l1
+  return wp.vec3d(vx / nrm, vy / nrm, ratio)
+
+
+@wp.kernel
+def _finalize_gradient_kernel(
+  # Model:
+  match_sd: wp.float64,
+  inflation: wp.float64,
+  degenerate_ratio: wp.float64,
+  unobserved_var: wp.float64,
+  margin_ref: float,
+  min_quality: float,
+  min_beams: int,
+  map_weight_min: float,
+  # Data in:
+  used_in: wp.array[int],
+  pred_in: wp.array[wp.vec3d],
+  best_in: wp.array[wp.vec3d],
+  stats_in: wp.array[wp.vec3],
+  ginfo_in: wp.array[wp.mat33d],
+  gcount_in: wp.array[int],
+  gmapvar_in: wp.array[wp.float64],
+  map_var_scale: wp.float64,
+  count_in: wp.array[int],
+  # Data in/out:
+  map_ready_io: wp.array[int],
+  degenerate_io: wp.array[int],
+  # Data out:
+  meas_out: wp.array2d[wp.vec3d],
+  meas_info_out: wp.array2d[wp.mat33d],
+  meas_ok_out: wp.array2d[int],
+  quality_out: wp.array[float],
+  weight_out: wp.array[float],
+  weak_out: wp.array[int],
+):
+  """The match as a PriorFactorPose2 with the gradient covariance (``match_covariance='gradient'``,
+  docs/slam.md): information q * H / (inflation * match_sd^2), H the point-to-wall information of
+  the matched endpoints (world frame), plus 1 / unobserved_var on every axis; when the xy block's
+  eigenvalue ratio is below ``degenerate_ratio`` (a featureless corridor) its weak direction carries
+  no information and the measurement keeps the prediction's component along it."""
+  e = wp.tid()
+  n = count_in[e]
+  used = used_in[e]
+  weak_out[e] = 0
+  if used < min_beams:
+    degenerate_io[e] = degenerate_io[e] + 1
+    quality_out[e] = 0.0
+    weight_out[e] = 0.0
+    return
+  if map_ready_io[e] == 0:
+    map_ready_io[e] = 1
+    quality_out[e] = 0.0
+    weight_out[e] = 1.0
+    return
+  st = stats_in[e]
+  q = st[0] * wp.clamp((st[0] - st[1]) / margin_ref, 0.0, 1.0)
+  quality_out[e] = q
+  weight_out[e] = map_weight_min + (1.0 - map_weight_min) * q
+  if q < min_quality or gcount_in[e] < 3:
+    return
+  z = best_in[e]
+  h = ginfo_in[e]
+  wd = _weak_xy_direction(h)
+  zero = wp.float64(0.0)
+  one = wp.float64(1.0)
+  reg = one / unobserved_var
+  if wd[2] < degenerate_ratio:
+    # remove the weak direction v from H (P H P with P = I - v v') and from the correction
+    p = wp.mat33d(one - wd[0] * wd[0], -wd[0] * wd[1], zero, -wd[0] * wd[1], one - wd[1] * wd[1], zero, zero, zero, one)
+    h = p @ h @ p
+    pr = pred_in[e]
+    along = (z[0] - pr[0]) * wd[0] + (z[1] - pr[1]) * wd[1]
+    z = wp.vec3d(z[0] - along * wd[0], z[1] - along * wd[1], z[2])
+    weak_out[e] = 1
+  lam = h * (wp.float64(q) / (inflation * match_sd * match_sd)) + wp.mat33d(reg, zero, zero, zero, reg, zero, zero, zero, reg)
+  if map_var_scale > zero:
+    # the map's own position uncertainty where the scan landed (isotropic in xy)
+    mv = map_var_scale * gmapvar_in[e]
+    lam = wp.inverse(wp.inverse(lam) + wp.mat33d(mv, zero, zero, zero, mv, zero, zero, zero, zero))
+  # world-frame information -> body frame of the measurement: R^T Lambda R (R rotates xy)
+  c = wp.cos(z[2])
+  s = wp.sin(z[2])
+  rot = wp.mat33d(c, -s, zero, s, c, zero, zero, zero, one)
+  info = wp.transpose(rot) @ lam @ rot
+  meas_out[e, n - 1] = z
+  meas_info_out[e, n - 1] = wp.float64(0.5) * (info + wp.transpose(info))
+  meas_ok_out[e, n - 1] = 1
+
+
 @wp.kernel
 def _newest_kernel(
   count_in: wp.array[int],
@@ -262,6 +401,10 @@ class WarpSlam(GraphRunner):
       raise ValueError("SLAM search steps, beam stride and Gauss-Newton iterations must be >= 1")
     if cfg.per_env_block_dim < 1 or cfg.per_env_block_dim > 1024:
       raise ValueError(f"SLAM per_env_block_dim must be in [1, 1024], got {cfg.per_env_block_dim}")
+    if cfg.match_covariance not in ("gradient", "spread"):
+      raise ValueError(f"SLAM match_covariance must be 'gradient' or 'spread', got {cfg.match_covariance!r}")
+    if not (cfg.match_sd > 0 and cfg.match_inflation > 0 and cfg.gradient_min > 0 and cfg.degenerate_ratio >= 0):
+      raise ValueError("SLAM match_sd, match_inflation and gradient_min must be > 0, degenerate_ratio >= 0")
     if cfg.coarse_lookup not in ("bilinear", "nearest"):
       raise ValueError(f"SLAM coarse_lookup must be 'bilinear' or 'nearest', got {cfg.coarse_lookup!r}")
     wp.init()
@@ -331,6 +474,12 @@ class WarpSlam(GraphRunner):
       self.stats = z(n, dtype=wp.vec3)
       self.spread = z(n, dtype=wp.mat33d)
       self.used = z(n, dtype=int)
+      self.ginfo = z(n, dtype=wp.mat33d)
+      self.gcount = z(n, dtype=int)
+      self.gmapvar = z(n, dtype=wp.float64)
+      track = cfg.match_covariance == "gradient" and cfg.map_var_scale > 0
+      self.mapvar = z(n, h, w) if track else z(1, 1, 1)
+      self._weak = z(n, dtype=int)
       self.map_ready = z(n, dtype=int)
       self._quality = z(n)
       self._weight = z(n)
@@ -352,6 +501,8 @@ class WarpSlam(GraphRunner):
       t(self._logodds),
     )
     self._ranges_t, self._odom_t = t(self._ranges), t(self._odom)
+    self.weak = t(self._weak)
+    """(N,) int32: 1 where the last match left a featureless direction to odometry ('gradient')."""
     self._reset_mask_t, self._reset_pose_t = t(self._reset_mask), t(self._reset_pose)
     self._step_graph = self._reset_graph = None
     self.reset(torch.arange(n, device=self.torch_device), torch.zeros(n, 3, device=self.torch_device))
@@ -399,6 +550,36 @@ class WarpSlam(GraphRunner):
       fstep = wp.vec3(*fine)
       wp.launch(M.refine_kernel, dim=(n, 27), inputs=[*common, fstep, self._logodds, self._ranges, self.best], outputs=[self.fine_scores])
       self._per_env(M.refine_select_kernel, [fstep, self.fine_scores], [self.best, self.stats])
+    if cfg.match_covariance == "gradient":
+      self._per_env(
+        M.gradient_information_kernel,
+        [*common, cfg.gradient_min, self._logodds, self.mapvar, self._ranges, self.best],
+        [self.ginfo, self.gcount, self.gmapvar],
+      )
+      self._per_env(
+        _finalize_gradient_kernel,
+        [
+          wp.float64(cfg.match_sd),
+          wp.float64(cfg.match_inflation),
+          wp.float64(cfg.degenerate_ratio),
+          wp.float64(cfg.unobserved_var),
+          cfg.margin_ref,
+          cfg.min_quality,
+          cfg.min_beams,
+          cfg.map_weight_min,
+          self.used,
+          self.newest,
+          self.best,
+          self.stats,
+          self.ginfo,
+          self.gcount,
+          self.gmapvar,
+          wp.float64(cfg.map_var_scale),
+          self.count,
+        ],
+        [self.map_ready, self._degenerate, self.meas, self.meas_info, self.meas_ok, self._quality, self._weight, self._weak],
+      )
+      return
     self._per_env(
       _finalize_match_kernel,
       [
@@ -461,6 +642,26 @@ class WarpSlam(GraphRunner):
       ],
       outputs=[self._logodds],
     )
+    if self.mapvar.shape[1] > 1:
+      wp.launch(
+        G.map_variance_kernel,
+        dim=(self.num_envs, self.nbeam),
+        inputs=[
+          self.angles,
+          self.mount,
+          self.min_range,
+          self.max_range,
+          wp.vec2(*self.grid_origin),
+          cfg.resolution,
+          cfg.hit,
+          self._ranges,
+          self.newest,
+          self.cov64,
+          self._weight,
+          self._logodds,
+        ],
+        outputs=[self.mapvar],
+      )
 
   def _step_impl(self) -> None:
     self._advance()
@@ -479,6 +680,8 @@ class WarpSlam(GraphRunner):
     )
     wp.launch(W.reset_aux_kernel, dim=self.num_envs, inputs=[self._reset_mask], outputs=[self.map_ready, self._degenerate, self._quality])
     wp.launch(G.clear_map_kernel, dim=(self.num_envs, h), inputs=[self._reset_mask], outputs=[self._logodds])
+    if self.mapvar.shape[1] > 1:
+      wp.launch(G.clear_map_kernel, dim=(self.num_envs, h), inputs=[self._reset_mask], outputs=[self.mapvar])
     self._outputs()
 
   @classmethod

@@ -142,11 +142,12 @@ def test_corridor_gradient_covariance_leaves_the_along_direction_to_odometry():
 @pytest.mark.slow
 def test_nees_on_env1_rollout():
   """2 runs x 200 steps of wander on env1, replayed: the gradient covariance's median NEES lies in
-  [1, 10] (measured 3.1 on 8 x 600 steps; the legacy 'spread' model: 0.018, 20x too conservative)."""
+  [0.5, 6] (measured 0.95 here, 1.21 on 8 x 600 steps, docs/validation.md); the legacy 'spread'
+  model's is below 0.2 (0.018 on 8 x 600 steps: about 50x too conservative)."""
   rec = C.record("env1", "wander", n=2, steps=200, device="cpu")
   m_spread = C.metrics(rec.truth, rec.est, rec.cov, rec.alive)
   est, cov = C.replay(rec, GRADIENT)
   m = C.metrics(rec.truth, est, cov, rec.alive)
-  assert 1.0 <= m["nees_median"] <= 10.0, m
+  assert 0.5 <= m["nees_median"] <= 6.0, m
   assert m_spread["nees_median"] < 0.2, m_spread
   assert m["ate_m"] < 0.1

@@ -73,6 +73,11 @@ def test_bench_all_on_the_cpu_writes_what_compare_reads(tmp_path: Path, capsys):
       "4",
       "--accuracy-steps",
       "10",
+      "--accuracy-scenes",
+      "env1",
+      "--accuracy-drivers",
+      "wander",
+      "--no-accuracy-corridor",
     ]
   )
   data = json.loads(out.read_text())

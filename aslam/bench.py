@@ -69,7 +69,7 @@ def _print_table(title: str, rows: list[_Row]) -> None:
 
 
 def _drive(sim, k: int) -> None:
-  """A few steps of a wandering command so that contacts and scans are realistic."""
+  """A few steps of random forward commands so that contacts and scans are realistic (the sim alone, no env)."""
   g = torch.Generator(device=sim.torch_device)
   g.manual_seed(0)
   for _ in range(k):
@@ -160,28 +160,34 @@ def bench_slam(sizes, scene: str, device: str, reps: int, variants=("anchor",), 
 
 def slam_accuracy(scene: str, device: str, n: int = 64, steps: int = 600, seed: int = 0, slam_cfg=None) -> dict:
   """ATE of the Warp SLAM (``slam_cfg``, default SlamConfig()) and Pearson corr(position error, U
-  shifted by the best lag) under a scripted wandering policy."""
-  from aslam.sim import BatchSim, SimConfig
-  from aslam.slam import SlamConfig, WarpSlam
+  shifted by the best lag) under ``aslam.agents.WanderAgent``: an ``ActiveSlamEnv`` driven by
+  ``aslam.agents.drive`` (no auto-reset; an env that touches an obstacle stands still and is left out)."""
+  from aslam.agents import WanderAgent, drive
+  from aslam.env import ActiveSlamEnv, EnvConfig
+  from aslam.metrics import lagged_correlation
+  from aslam.sim import SimConfig
+  from aslam.slam import SlamConfig
   from aslam.uncertainty import u_fixed
 
-  sim = BatchSim(SimConfig(scene=scene, num_envs=n, device=device, seed=seed, spawn_margin=0.3))
-  slam = WarpSlam.from_sim(slam_cfg or SlamConfig(), sim)
-  slam.reset(torch.arange(n, device=sim.torch_device), sim.pose.clone())
+  sim = SimConfig(scene=scene, num_envs=n, device=device, seed=seed, spawn_margin=0.3)
+  env = ActiveSlamEnv(EnvConfig(sim=sim, slam="warp", warp_slam=slam_cfg or SlamConfig(), auto_reset=False, episode_length=steps + 1))
   errs, us, cols = [], [], []
-  for k in range(steps):
-    v, w = wander(sim.ranges, k)
-    sim.step(v, w)
-    pose, cov = slam.step(sim.ranges, sim.odom)
-    errs.append((pose[:, :2] - sim.pose[:, :2]).norm(dim=1))
-    us.append(u_fixed(cov))
-    cols.append(sim.collided.clone())
+
+  def record(t: int, active: torch.Tensor) -> None:
+    errs.append((env.est_pose[:, :2] - env.true_pose[:, :2]).norm(dim=1))
+    us.append(u_fixed(env.est_cov))
+    cols.append(env.sim.collided.clone())
+
+  drive(env, WanderAgent(), steps, record, check_every=0)
   err = torch.stack(errs).cpu().numpy()  # (T, N)
   u = torch.stack(us).cpu().numpy()
   collided = torch.stack(cols).cpu().numpy().any(0)
   keep = ~collided
-  ate = float(np.sqrt(np.mean(err[:, keep] ** 2)))
-  best_lag, best_r = lagged_correlation(err[:, keep], u[:, keep])
+  if keep.any():
+    ate = float(np.sqrt(np.mean(err[:, keep] ** 2)))
+    best_lag, best_r = lagged_correlation(err[:, keep], u[:, keep])
+  else:  # every robot touched an obstacle
+    ate, best_lag, best_r = float("nan"), 0, float("nan")
   return {
     "scene": scene,
     "envs": int(keep.sum()),
@@ -191,33 +197,6 @@ def slam_accuracy(scene: str, device: str, n: int = 64, steps: int = 600, seed: 
     "pearson": best_r,
     "mean_u": float(u.mean()),
   }
-
-
-def wander(ranges: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
-  """A reactive scripted policy: forward, turn away from the nearer side near obstacles."""
-  nb = ranges.shape[1]
-  front = ranges[:, nb // 3 : 2 * nb // 3].min(1).values
-  left = ranges[:, 2 * nb // 3 :].min(1).values
-  right = ranges[:, : nb // 3].min(1).values
-  turn = torch.where(left > right, 1.0, -1.0)
-  v = torch.where(front < 0.6, torch.full_like(front, 0.05), torch.full_like(front, 0.3))
-  w = torch.where(front < 0.6, turn, 0.4 * torch.sin(torch.full_like(front, k / 25.0)))
-  return v, w
-
-
-def lagged_correlation(err: np.ndarray, u: np.ndarray, max_lag: int = 50) -> tuple[int, float]:
-  """Lag L >= 0 maximizing the Pearson correlation of err[t] with u[t + L] (U lags the error),
-  pooled over envs; returns (L, r)."""
-  best = (0, -1.0)
-  for lag in range(0, max_lag + 1):
-    a = err[: len(err) - lag].ravel()
-    b = u[lag:].ravel()
-    if a.std() < 1e-12 or b.std() < 1e-12:
-      continue
-    r = float(np.corrcoef(a, b)[0, 1])
-    if r > best[1]:
-      best = (lag, r)
-  return best
 
 
 def bench(

@@ -104,3 +104,20 @@ def test_floor_costs_follow_the_config():
   rows = floor_table(8192, DEFAULT_CEILINGS, {"slam/match": 1.9}, ngeom=200)
   m = next(r for r in rows if r["stage"] == "slam/match")
   assert m["ratio"] == pytest.approx(1.9 / m["floor_ms"]) and m["bound"] == "memory"
+
+
+def test_slam_accuracy_drives_the_env_with_the_wander_agent(monkeypatch):
+  """bench.slam_accuracy goes through ActiveSlamEnv + aslam.agents.drive (one rollout path)."""
+  import aslam.agents as A
+  from aslam.bench import slam_accuracy
+
+  calls = []
+  real = A.drive
+  monkeypatch.setattr(
+    A, "drive", lambda env, agent, steps, *a, **k: calls.append((type(env).__name__, agent.name)) or real(env, agent, steps, *a, **k)
+  )
+  r = slam_accuracy("env1", "cpu", n=2, steps=40)
+  assert calls == [("ActiveSlamEnv", "wander")]
+  assert r["steps"] == 40 and 0 <= r["envs"] <= 2 and 0 <= r["best_lag"] <= 50
+  if r["envs"]:
+    assert 0.0 <= r["ate_rmse_m"] < 0.5 and 0.0 <= r["mean_u"] <= 1.0

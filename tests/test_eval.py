@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 import torch
 
-from aslam.eval import metrics as M
-from aslam.eval.agents import FrontierAgent, RandomAgent, descend, wavefront, wavefront_reference
+from aslam import metrics as M
+from aslam.agents import FrontierAgent, RandomAgent, descend, wavefront, wavefront_reference
 from aslam.eval.raster import RasterConfig, build_raster, scene_key, scene_raster, slice_triangles
 from aslam.eval.run import EvalOptions, evaluate_scene
 from aslam.scenes.registry import compose_scene
@@ -284,7 +284,7 @@ def test_policy_agent_from_a_checkpoint(tmp_path):
   from rsl_rl.utils import resolve_class
   from tensordict import TensorDict
 
-  from aslam.eval.agents import PolicyAgent
+  from aslam.agents import PolicyAgent
   from aslam.rl.config import resolve, rsl_rl_cfg, to_dict, train_config
 
   # a freshly initialized actor saved the way `aslam train` does, then loaded through aslam.rl.export.load_policy
@@ -370,7 +370,7 @@ def test_figures_contain_data(tmp_path):
   t = np.arange(400)
   err = 0.05 + 0.04 * np.sin(t / 30.0)
   u = np.roll(err, 12) * 8
-  from aslam.bench import lagged_correlation
+  from aslam.metrics import lagged_correlation
 
   lag, r = lagged_correlation(err[:, None], u[:, None])
   assert lag == 12 and r > 0.99

@@ -44,12 +44,12 @@ def room() -> synthetic.SegmentWorld:
 
 
 @pytest.fixture(scope="module")
-def lap(room) -> synthetic.Rollout:
+def lap(room) -> synthetic.SyntheticRun:
   """1.15 laps around the pillar: the robot returns to where it started and goes on."""
   return synthetic.rollout(room, START, synthetic.ROOM_LOOP, ANGLES, MOUNT, laps=1.15, seed=3)
 
 
-def _run(ro: synthetic.Rollout, cfg: GtsamSlamConfig) -> tuple[EnvGraph, np.ndarray, np.ndarray, np.ndarray]:
+def _run(ro: synthetic.SyntheticRun, cfg: GtsamSlamConfig) -> tuple[EnvGraph, np.ndarray, np.ndarray, np.ndarray]:
   g = EnvGraph(cfg, ANGLES, MOUNT)
   g.reset(ro.poses[0])
   out = [g.step(ro.scans[t], ro.odom[t]) for t in range(len(ro.scans))]
@@ -221,7 +221,7 @@ def test_loop_closure_reduces_newest_covariance(lap, runs):
 # --- the protocol over worker processes ---------------------------------------------------------
 
 
-def _inputs(ro: synthetic.Rollout, t: int, n: int, dtype=torch.float32) -> tuple[torch.Tensor, torch.Tensor]:
+def _inputs(ro: synthetic.SyntheticRun, t: int, n: int, dtype=torch.float32) -> tuple[torch.Tensor, torch.Tensor]:
   """Env e replays the rollout with its odometry scaled by (1 + 0.1 e): distinct per env."""
   s = torch.tensor(ro.scans[t], dtype=dtype).repeat(n, 1)
   u = torch.tensor(ro.odom[t], dtype=dtype).repeat(n, 1) * (1 + 0.1 * torch.arange(n, dtype=dtype))[:, None]

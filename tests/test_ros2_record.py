@@ -89,7 +89,7 @@ def test_an_existing_bag_is_never_overwritten(env, tmp_path):
 
 
 def test_eval_record_writes_one_bag_per_run(tmp_path):
-  from aslam.eval.agents import RandomAgent
+  from aslam.agents import RandomAgent
   from aslam.eval.run import EvalOptions, evaluate_scene
 
   res = evaluate_scene(RandomAgent(seed=0), "env2", EvalOptions(runs=2, steps=8, device="cpu", record=tmp_path / "bags"))

@@ -11,7 +11,7 @@ import pytest
 import torch
 import warp as wp
 
-from aslam.bench import wander
+from aslam.agents import wander
 from aslam.sim import BatchSim, SimConfig
 from aslam.slam import SlamConfig, WarpSlam
 from aslam.slam import reference as R

@@ -192,15 +192,20 @@ class ActiveSlamEnv(VecEnv):
     return self._obs
 
   def step(self, actions: torch.Tensor, check_sim: bool = True) -> tuple[TensorDict, torch.Tensor, torch.Tensor, dict]:
-    """One control step for all envs; returns (obs, rewards (N,), dones (N,) long, extras).
+    """One control step for all envs from the policy's raw actions (N, 2) (``ActionConfig`` maps them
+    to (v, w)); returns (obs, rewards (N,), dones (N,) long, extras).
 
     Every persistent tensor is updated in place and nothing reads the device from the host, so
     the step can be captured as a CUDA graph (``aslam.env.graph``); ``check_sim`` False leaves out
     the sim's periodic overflow check (a host readback) for that."""
+    return self.step_command(action_to_command(actions.to(self.device, torch.float32), self.cfg.action), check_sim)
+
+  def step_command(self, command: torch.Tensor, check_sim: bool = True) -> tuple[TensorDict, torch.Tensor, torch.Tensor, dict]:
+    """``step`` from commands (N, 2) (v, w) as they are (the agents of ``aslam.agents``)."""
     cfg, rc, sim = self.cfg, self.cfg.reward, self.sim
     prof = self.stage_times is not None
     t = self._tick(None, 0.0) if prof else 0.0
-    self.command.copy_(action_to_command(actions.to(self.device, torch.float32), cfg.action))
+    self.command.copy_(command.to(self.device, torch.float32))
     sim.step(self.command, check=check_sim)
     if prof:
       t = self._tick("sim", t)

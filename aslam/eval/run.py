@@ -3,7 +3,7 @@
 For each agent and scene: one ``ActiveSlamEnv`` (BatchSim + Warp SLAM) with one world per run,
 all runs in parallel; every agent of a scene starts from the same spawn poses (drawn with
 ``seed`` from the environment's collision-free spawn pool). Each run lasts ``steps`` control
-steps or ends at the first physical contact. Metrics (``aslam.eval.metrics``) per run and
+steps or ends at the first physical contact. Metrics (``aslam.metrics``) per run and
 aggregated (mean, sd, best); written to ``results/<name>/``: ``table.md``, ``metrics.csv``
 (one row per run), ``metrics.json`` (configuration, aggregates, per-run values and explored-%
 curves) and PNG figures (``aslam.eval.figures``).
@@ -27,12 +27,10 @@ import numpy as np
 import torch
 import tyro
 
-from aslam.bench import lagged_correlation
+from aslam.agents import FrontierConfig, drive, make_agent
 from aslam.env import ActiveSlamEnv, EnvConfig
-from aslam.env.config import ActionConfig
-from aslam.eval.agents import FrontierConfig, make_agent
-from aslam.eval.metrics import SeenCells, ate_rmse, summarize, visited_cells
 from aslam.eval.raster import FreeSpaceRaster, RasterConfig, scene_raster
+from aslam.metrics import SeenCells, ate_rmse, lagged_correlation, summarize, visited_cells
 from aslam.safety import atomic_path, atomic_write_text, check_writable, require, require_int
 from aslam.scenes.registry import BUILTIN_SCENES, SceneError, resolve_scene
 from aslam.sim.layouts import LayoutPoolConfig, is_procedural, parse_procedural
@@ -176,14 +174,13 @@ def default_runs(device: str) -> int:
 def eval_env_config(base: EnvConfig, scene: str, raster: FreeSpaceRaster, opts: EvalOptions, device: str) -> EnvConfig:
   """``base`` (an agent's environment: the checkpoint's for a policy, defaults for the baselines)
   with the evaluation's scene, worlds, seed, device, SLAM grid covering the scene, episode end
-  rules, no auto-reset and the exact 'clip' action mapping (the runner feeds commands)."""
+  rules and no auto-reset (the agents' commands go in as they are: ``ActiveSlamEnv.step_command``)."""
   runs = opts.runs if opts.runs is not None else default_runs(device)
   sim = dataclasses.replace(base.sim, scene=scene, num_envs=runs, seed=opts.seed, device=device, spawn_margin=opts.spawn_margin)
   # the evaluation is nominal: no domain randomization; procedural scenes: the default generator, world i = layout i
   sim = dataclasses.replace(sim, randomize=RandomizationConfig(), layouts=LayoutPoolConfig(redraw="cycle", clearance=opts.spawn_clearance))
   size, origin = _slam_grid(raster, base.warp_slam.resolution, opts.slam_margin)
   slam = dataclasses.replace(base.warp_slam, grid_size=size, grid_origin=origin)
-  action = ActionConfig(mode="clip", v_max=base.action.v_max, w_max=base.action.w_max)
   return dataclasses.replace(
     base,
     sim=sim,
@@ -193,14 +190,8 @@ def eval_env_config(base: EnvConfig, scene: str, raster: FreeSpaceRaster, opts: 
     auto_reset=False,
     collision_range=opts.collision_range,
     terminate_on_contact=True,
-    action=action,
     spawn_clearance=opts.spawn_clearance,
   )
-
-
-def _commands_to_actions(cmd: torch.Tensor, action: ActionConfig) -> torch.Tensor:
-  """(v, w) -> the raw actions that the 'clip' mapping turns back into exactly (v, w)."""
-  return torch.stack([2.0 * cmd[:, 0] / action.v_max - 1.0, cmd[:, 1] / action.w_max], dim=-1)
 
 
 def spawn_starts(env: ActiveSlamEnv, runs: int, seed: int) -> np.ndarray:
@@ -246,39 +237,32 @@ def evaluate_scene(agent, scene: str, opts: EvalOptions, starts: np.ndarray | No
   alive = torch.zeros(steps + 1, n, dtype=torch.bool, device=dev)
   contact = torch.zeros(steps + 1, n, dtype=torch.bool, device=dev)
   curve, curve_steps = [], []
-  active = torch.ones(n, dtype=torch.bool, device=dev)
   gt[0], est[0], alive[0] = sim.pose, env.est_pose, True
   seen.update(sim.pose, sim.ranges)
   curve.append(seen.explored(free_t))
   curve_steps.append(0)
-  agent.reset(env)
   from aslam.ros2.record import open_recorder
 
   rec = open_recorder(opts.record, env, f"{_slug(agent.name)}_{Path(str(scene)).stem}", live=opts.live)
   t0 = time.perf_counter()
-  last = 0
-  for t in range(1, steps + 1):
-    cmd = agent.act(env).to(dev, torch.float32) * active[:, None]
-    env.step(_commands_to_actions(cmd, cfg.action))
+
+  def record(t: int, active: torch.Tensor) -> None:
     rec.step(active)
     gt[t], est[t], alive[t] = env.true_pose, env.est_pose, active
     u[t] = u_fixed(env.est_cov, ucfg.d_min, ucfg.d_max)
     contact[t] = (sim.collided > 0) & active
     seen.update(sim.pose, sim.ranges, active)
-    active = active & ~env.terminated
-    last = t
     if t % opts.curve_every == 0 or t == steps:
       curve.append(seen.explored(free_t))
       curve_steps.append(t)
-    if t % 100 == 0:
-      done = not bool(active.any())
-      if t % 500 == 0 or done:
-        ex = 100.0 * float(seen.explored(free_t).mean())
-        log(
-          f"  {agent.name} {Path(str(scene)).stem}: step {t}/{steps}, {int(active.sum())}/{n} running, explored {ex:.1f}% (mean), {(time.perf_counter() - t0) / t * 1e3:.0f} ms/step"
-        )
-      if done:
-        break
+    if t % 500 == 0:
+      ex = 100.0 * float(seen.explored(free_t).mean())
+      running = int((active & ~env.terminated).sum())
+      log(
+        f"  {agent.name} {Path(str(scene)).stem}: step {t}/{steps}, {running}/{n} running, explored {ex:.1f}% (mean), {(time.perf_counter() - t0) / t * 1e3:.0f} ms/step"
+      )
+
+  last = drive(env, agent, steps, record)
   for p in rec.close():
     log(f"  bag: {p}")
   if last < steps:  # every run ended early: pad the records with the final state

@@ -42,14 +42,14 @@ class GraphRun:
   graph: EnvGraph
 
 
-def env1_rollout(laps: float, seed: int = 0) -> synthetic.Rollout:
+def env1_rollout(laps: float, seed: int = 0) -> synthetic.SyntheticRun:
   """``laps`` laps of synthetic.ENV1_LOOP in env1, 128 beams, BatchSim-like noise."""
   world = synthetic.env1_world()
   start = np.array([-0.3, -3.3, 0.0])
   return synthetic.rollout(world, start, synthetic.ENV1_LOOP, default_beam_angles(), np.array(LIDAR_MOUNT), laps=laps, seed=seed)
 
 
-def run_graph(ro: synthetic.Rollout, cfg: GtsamSlamConfig | None = None) -> GraphRun:
+def run_graph(ro: synthetic.SyntheticRun, cfg: GtsamSlamConfig | None = None) -> GraphRun:
   """Runs one EnvGraph over a rollout, timing each step."""
   g = EnvGraph(cfg or GtsamSlamConfig(), default_beam_angles(ro.scans.shape[1]), np.array(LIDAR_MOUNT))
   g.reset(ro.poses[0])
@@ -119,7 +119,7 @@ def loop_errors(g: EnvGraph, gt_poses: np.ndarray) -> np.ndarray:
   return np.array(out)
 
 
-def bench_workers(ro: synthetic.Rollout, num_envs: int, num_workers: int, steps: int) -> tuple[float, float]:
+def bench_workers(ro: synthetic.SyntheticRun, num_envs: int, num_workers: int, steps: int) -> tuple[float, float]:
   """Mean and p99 wall ms of GtsamSlam.step for num_envs envs replaying the same rollout."""
   import torch
 

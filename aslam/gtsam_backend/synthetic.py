@@ -26,7 +26,7 @@ __all__ = [
   "scan",
   "follow_waypoints",
   "odometry",
-  "Rollout",
+  "SyntheticRun",
   "rollout",
 ]
 
@@ -176,7 +176,7 @@ def odometry(
 
 
 @dataclass
-class Rollout:
+class SyntheticRun:
   poses: np.ndarray
   """(T + 1, 3) ground truth; poses[0] is the reset pose."""
   scans: np.ndarray
@@ -197,10 +197,10 @@ def rollout(
   seed: int = 0,
   odom_noise: tuple[float, float, float, float] = (0.001, 0.02, 0.001, 0.02),
   **drive,
-) -> Rollout:
+) -> SyntheticRun:
   """Drives ``waypoints`` and records scans and odometry like BatchSim.step would."""
   rng = np.random.default_rng(seed)
   poses = follow_waypoints(start, waypoints, laps=laps, **drive)
   scans = np.array([scan(world, p, angles, mount, rng) for p in poses[1:]])
   noisy, gt = odometry(poses, rng, odom_noise)
-  return Rollout(poses, scans, noisy, gt)
+  return SyntheticRun(poses, scans, noisy, gt)

@@ -1,8 +1,8 @@
 """One recorded BatchSim rollout fed to several SLAM backends at once (same scans, same odometry).
 
-``run_rollout`` drives N worlds of a scene with the scripted ``aslam.bench.wander`` policy on
-the CPU and, at every control step, hands the same ``sim.ranges`` and ``sim.odom`` to every
-backend: ``WarpSlam`` instances (one per ``SlamConfig``) and optionally ``GtsamSlam`` (a
+``run_rollout`` drives an ``ActiveSlamEnv`` of N worlds with ``aslam.agents.WanderAgent`` on the
+CPU (``aslam.agents.drive``); the env's SLAM is a ``aslam.slam.fanout.FanOut`` that hands the same
+``sim.ranges`` and ``sim.odom`` to every backend: ``WarpSlam`` instances (one per ``SlamConfig``) and optionally ``GtsamSlam`` (a
 ``GtsamSlamConfig``). It records the ground truth, the odometry, dead reckoning, collisions,
 each backend's newest pose and covariance (float64 for Warp: ``window_poses``,
 ``newest_covariance``), the wall time of each ``step`` call, and, for Warp backends, the
@@ -81,14 +81,18 @@ def run_rollout(
     odom_noise: BatchSim odometry noise (default: ``SimConfig``'s).
     progress: print a line every 100 steps.
   """
-  from aslam.bench import wander
+  from aslam.agents import WanderAgent, drive
+  from aslam.env import ActiveSlamEnv, EnvConfig
   from aslam.gtsam_backend.config import GtsamSlamConfig
   from aslam.sim import BatchSim, SimConfig
   from aslam.slam import WarpSlam
+  from aslam.slam.fanout import FanOut
 
   record_every = record_every or {}
   kw = {} if odom_noise is None else {"odom_noise": tuple(odom_noise)}
-  sim = BatchSim(SimConfig(scene=scene, num_envs=num_envs, device="cpu", seed=seed, spawn_margin=0.3, **kw))
+  sim_cfg = SimConfig(scene=scene, num_envs=num_envs, device="cpu", seed=seed, spawn_margin=0.3, **kw)
+  sim = BatchSim(sim_cfg)
+  start = sim.pose.clone()  # the sim's own spawn draw
   n = num_envs
   objs: dict[str, object] = {}
   for name, cfg in backends.items():
@@ -100,7 +104,7 @@ def run_rollout(
       objs[name] = GtsamSlam.from_sim(cfg, sim)
     else:
       raise TypeError(f"backend {name!r}: expected SlamConfig or GtsamSlamConfig, got {type(cfg).__name__}")
-  start = sim.pose.clone()
+  fan = FanOut(objs)
   truth = np.zeros((steps + 1, n, 3))
   odom = np.zeros((steps, n, 3))
   dead = np.zeros((steps + 1, n, 3))
@@ -127,28 +131,29 @@ def run_rollout(
       for f, v in obj.last_info.items():
         tr.info.setdefault(f, np.zeros((steps, n)))[k - 1] = v
 
+  t0 = time.perf_counter()
+
+  def record(t: int, active: torch.Tensor) -> None:
+    k = t - 1
+    truth[t] = sim.pose.double().numpy()
+    odom[k] = sim.odom.double().numpy()
+    collided[k] = sim.collided.numpy() != 0
+    for e in range(n):
+      dead[t, e] = R.compose(dead[k, e], odom[k, e])
+    for name in objs:
+      traces[name].step_ms[k] = fan.step_ms[name]
+      read(name, t, fan.last[name])
+    if progress and t % 100 == 0:
+      print(f"  rollout step {t}/{steps} ({time.perf_counter() - t0:.0f} s)", flush=True)
+
   try:
-    for name, obj in objs.items():
-      obj.reset(torch.arange(n), start.clone())
+    # no auto-reset, no spawn filtering: the robots wander from the sim's draw for all steps
+    env_cfg = EnvConfig(sim=sim_cfg, slam="toy", auto_reset=False, spawn_clearance=0.0, episode_length=steps + 1)
+    env = ActiveSlamEnv(env_cfg, sim=sim, slam=fan)
+    env.reset(poses=start)
+    for name in objs:
       read(name, 0, None)
-    t0 = time.perf_counter()
-    for k in range(steps):
-      v, w = wander(sim.ranges, k)
-      sim.step(v, w)
-      truth[k + 1] = sim.pose.double().numpy()
-      odom[k] = sim.odom.double().numpy()
-      collided[k] = sim.collided.numpy() != 0
-      for e in range(n):
-        dead[k + 1, e] = R.compose(dead[k, e], odom[k, e])
-      for name, obj in objs.items():
-        t1 = time.perf_counter()
-        out = obj.step(sim.ranges, sim.odom)
-        traces[name].step_ms[k] = (time.perf_counter() - t1) * 1e3
-        read(name, k + 1, out)
-      if progress and (k + 1) % 100 == 0:
-        print(f"  rollout step {k + 1}/{steps} ({time.perf_counter() - t0:.0f} s)", flush=True)
+    drive(env, WanderAgent(), steps, record, freeze_finished=False)
   finally:
-    for obj in objs.values():
-      if hasattr(obj, "close"):
-        obj.close()
+    fan.close()
   return Rollout(scene, seed, n, steps, truth, odom, dead, collided, tuple(sim.cfg.odom_noise), traces)

@@ -1,4 +1,5 @@
-"""Evaluation metrics: pure functions of trajectories and scans, and the on-device "seen" accumulator.
+"""Metrics of rollouts (evaluation, the SLAM benchmarks, validation, the demo): pure functions of
+trajectories and scans, and the on-device "seen" accumulator.
 
 Definitions (docs/evaluation.md):
 - unique visited cells: distinct 0.10 m cells of the ground-truth robot position (base origin)
@@ -30,6 +31,7 @@ __all__ = [
   "visited_cells",
   "episode_end",
   "ate_rmse",
+  "lagged_correlation",
   "explored_fraction",
   "trace_beams",
   "summarize",
@@ -66,6 +68,21 @@ def ate_rmse(gt: np.ndarray, est: np.ndarray) -> float:
   if len(gt) == 0:
     return float("nan")
   return float(np.sqrt(np.mean(np.sum((gt[:, :2] - est[:, :2]) ** 2, axis=1))))
+
+
+def lagged_correlation(err: np.ndarray, u: np.ndarray, max_lag: int = 50) -> tuple[int, float]:
+  """Lag L >= 0 maximizing the Pearson correlation of err[t] with u[t + L] (U lags the error),
+  pooled over envs; returns (L, r)."""
+  best = (0, -1.0)
+  for lag in range(0, min(max_lag, len(err) - 2) + 1):  # at least two samples per lag
+    a = err[: len(err) - lag].ravel()
+    b = u[lag:].ravel()
+    if a.std() < 1e-12 or b.std() < 1e-12:
+      continue
+    r = float(np.corrcoef(a, b)[0, 1])
+    if r > best[1]:
+      best = (lag, r)
+  return best
 
 
 def explored_fraction(seen: np.ndarray | torch.Tensor, free: np.ndarray | torch.Tensor) -> np.ndarray | torch.Tensor:

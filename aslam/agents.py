@@ -1,10 +1,14 @@
-"""Agents for ``aslam eval``, all batched over the N worlds of one ``ActiveSlamEnv``.
+"""Agents, all batched over the N envs of one ``ActiveSlamEnv``, and ``drive``: the one loop that
+steps an env with an agent (used by ``aslam demo``, ``aslam eval``, the SLAM accuracy bench and the
+validation rollouts).
 
 Every agent returns commands (v, w) (N, 2) inside the action box v in [0, v_max], w in
 [-w_max, w_max] (the paper's (0, 0.4) m/s and (-1, 1) rad/s) from ``act(env)``; ``reset(env)``
 starts the episodes of all worlds.
 
 - ``RandomAgent``: v and w uniform in the action box, drawn every ``hold`` steps.
+- ``WanderAgent``: the scripted reactive wander (forward, turn away from the nearer side near
+  obstacles), the fixed driver of the SLAM benchmarks and validation rollouts.
 - ``FrontierAgent``: frontier-based exploration after Yamauchi (1997), on the SLAM's own
   log-odds map and pose estimate (never the ground truth). See ``FrontierAgent``.
 - ``PolicyAgent``: an ``aslam train`` checkpoint, loaded with ``aslam.rl.export.load_policy``;
@@ -14,8 +18,10 @@ starts the episodes of all worlds.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 import torch
@@ -26,7 +32,69 @@ from scipy import ndimage
 from aslam.env.config import EnvConfig, action_to_command
 from aslam.slam import MapBackend
 
-__all__ = ["FrontierConfig", "RandomAgent", "FrontierAgent", "PolicyAgent", "make_agent", "wavefront", "wavefront_reference"]
+if TYPE_CHECKING:
+  from aslam.env import ActiveSlamEnv
+
+__all__ = [
+  "Agent",
+  "FrontierConfig",
+  "RandomAgent",
+  "WanderAgent",
+  "wander",
+  "FrontierAgent",
+  "PolicyAgent",
+  "make_agent",
+  "drive",
+  "wavefront",
+  "wavefront_reference",
+]
+
+
+class Agent(Protocol):
+  """What ``drive`` needs of an agent."""
+
+  name: str
+
+  def reset(self, env: ActiveSlamEnv) -> None:
+    """Starts the episodes of all envs (called once before the first ``act``)."""
+    ...
+
+  def act(self, env: ActiveSlamEnv) -> torch.Tensor:
+    """(N, 2) commands (v, w) for the env's current state."""
+    ...
+
+
+def drive(
+  env: ActiveSlamEnv,
+  agent: Agent,
+  steps: int,
+  on_step: Callable[[int, torch.Tensor], None] | None = None,
+  freeze_finished: bool = True,
+  check_every: int = 100,
+) -> int:
+  """Steps ``env`` with ``agent`` from the env's current state for up to ``steps`` control steps.
+
+  Every step: ``cmd = agent.act(env)``, commands of finished envs zeroed (``freeze_finished``: an env
+  whose episode ended by collision stands still from then on), ``env.step_command(cmd)``, then
+  ``on_step(t, active)`` with t = 1, 2, ... and ``active`` (N,) bool the envs that were still running
+  during step t. Every ``check_every`` steps (one host sync) the loop stops early once no env runs.
+  Returns the number of steps taken.
+  """
+  agent.reset(env)
+  active = torch.ones(env.num_envs, dtype=torch.bool, device=env.device)
+  t = 0
+  for t in range(1, steps + 1):
+    cmd = agent.act(env).to(env.device, torch.float32)
+    if freeze_finished:
+      cmd = cmd * active[:, None]
+    env.step_command(cmd)
+    if on_step is not None:
+      on_step(t, active)
+    if freeze_finished:
+      active = active & ~env.terminated
+      if check_every and t % check_every == 0 and not bool(active.any()):
+        break
+  return t
 
 
 class RandomAgent:
@@ -56,6 +124,41 @@ class RandomAgent:
       self._cmd = torch.stack([self.v_max * u[:, 0], self.w_max * (2.0 * u[:, 1] - 1.0)], dim=-1)
     self._t += 1
     return self._cmd
+
+
+def wander(ranges: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+  """The scripted reactive wander (v (N,), w (N,)) from a scan (N, n_beams) at step k: v = 0.3 m/s
+  while the front third of the scan reads at least 0.6 m, else 0.05 m/s turning at 1 rad/s toward
+  the more open side third; while clear, a slow weave w = 0.4 sin(k / 25). Deterministic."""
+  nb = ranges.shape[1]
+  front = ranges[:, nb // 3 : 2 * nb // 3].min(1).values
+  left = ranges[:, 2 * nb // 3 :].min(1).values
+  right = ranges[:, : nb // 3].min(1).values
+  turn = torch.where(left > right, 1.0, -1.0)
+  near = front < 0.6
+  v = torch.where(near, torch.full_like(front, 0.05), torch.full_like(front, 0.3))
+  w = torch.where(near, turn, 0.4 * torch.sin(torch.full_like(front, k / 25.0)))
+  return v, w
+
+
+class WanderAgent:
+  """``wander`` as an agent (the fixed driver of the SLAM accuracy bench and the validation rollouts)."""
+
+  name = "wander"
+
+  def __init__(self):
+    self._k = 0
+
+  def base_env_config(self) -> EnvConfig:
+    return EnvConfig()
+
+  def reset(self, env) -> None:
+    self._k = 0
+
+  def act(self, env) -> torch.Tensor:
+    v, w = wander(env.sim.ranges, self._k)
+    self._k += 1
+    return torch.stack([v, w], dim=-1)
 
 
 class PolicyAgent:
@@ -555,9 +658,11 @@ class FrontierAgent:
 
 
 def make_agent(spec: str, device: str | torch.device = "cpu", seed: int = 0, frontier: FrontierConfig = FrontierConfig(), stochastic: bool = False):
-  """'random', 'frontier' or a checkpoint (a model_<k>.pt, a run folder or 'latest')."""
+  """'random', 'wander', 'frontier' or a checkpoint (a model_<k>.pt, a run folder, 'latest' or a shipped policy's name)."""
   if spec == "random":
     return RandomAgent(seed=seed)
+  if spec == "wander":
+    return WanderAgent()
   if spec == "frontier":
     return FrontierAgent(frontier)
   return PolicyAgent(spec, device=device, stochastic=stochastic)

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from aslam.eval.agents import make_agent
+from aslam.agents import make_agent
 from aslam.eval.run import EvalOptions, evaluate_scene
 from aslam.rl.runner import shipped_policies
 

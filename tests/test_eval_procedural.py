@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 import torch
 
-from aslam.eval.metrics import explored_fraction
 from aslam.eval.procedural import layout_raster, procedural_rasters, procedural_starts
 from aslam.eval.raster import RasterConfig
+from aslam.metrics import explored_fraction
 from aslam.scenes.procedural import heldout_layouts
 
 

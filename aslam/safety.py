@@ -37,6 +37,8 @@ __all__ = [
   "staged_files",
   "inside_package",
   "output_beside",
+  "one_line_text",
+  "xml_comment_text",
 ]
 
 
@@ -182,6 +184,20 @@ def output_beside(source: str | Path, name: str, fallback: str | Path) -> Path:
     except UserError:
       pass
   return Path(fallback)
+
+
+def one_line_text(text: str) -> str:
+  """``text`` as one line of printable characters (newlines, tabs and control characters become spaces):
+  safe to put into a file header or a log line whatever a foreign file name holds."""
+  return "".join(c if c.isprintable() else " " for c in str(text))
+
+
+def xml_comment_text(text: str) -> str:
+  """``text`` safe inside an XML comment: one printable line without '--' (so without '-->') and not ending in '-'."""
+  text = one_line_text(text)
+  while "--" in text:
+    text = text.replace("--", "- -")
+  return text.rstrip("-")
 
 
 def pid_alive(pid: int) -> bool:

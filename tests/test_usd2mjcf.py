@@ -825,3 +825,128 @@ def test_third_party_usd_smoke(src: Path, tmp_path: Path) -> None:
   scale = float(np.ptp(want[:, :3], axis=0).max())
   np.testing.assert_allclose(verts.min(axis=0), want[:, :3].min(axis=0), atol=2e-3 * scale)
   np.testing.assert_allclose(verts.max(axis=0), want[:, :3].max(axis=0), atol=2e-3 * scale)
+
+
+# --- hostile stages: size limits, foreign names, signals ----------------------------------
+
+
+def test_size_limits_refuse_before_the_work(tmp_path: Path) -> None:
+  import time
+
+  st = new_stage(tmp_path / "many.usda")
+  cube(st, "/World/Floor", 1.0, [("translate", (0.0, 0.0, 0.5))])
+  pi = UsdGeom.PointInstancer.Define(st, "/World/Swarm")
+  cube(st, "/World/Swarm/Protos/C", 0.1, [])
+  pi.CreatePrototypesRel().SetTargets([Sdf.Path("/World/Swarm/Protos/C")])
+  n = 1_000_000
+  pi.CreateProtoIndicesAttr(Vt.IntArray(n))
+  pi.CreatePositionsAttr(Vt.Vec3fArray(n))
+  st.GetRootLayer().Save()
+  t0 = time.perf_counter()
+  with pytest.raises(UsdConversionError, match=r"/World/Swarm: point instances .*1,000,000 exceeds max_instances=100,000.*--max-instances"):
+    convert_usd(tmp_path / "many.usda", tmp_path / "many.xml")
+  assert time.perf_counter() - t0 < 30 and not list(tmp_path.glob("many.xml*")) and not list(tmp_path.glob(".*"))
+  # each limit is an option: lowered, a small stage trips it with the option's name
+  small = new_stage(tmp_path / "small.usda")
+  for k in range(5):
+    cube(small, f"/World/C{k}", 0.5, [("translate", (float(k), 0.0, 0.25))])
+  pts, faces = l_points()
+  mesh_prim(small, "/World/L", pts, faces, [])
+  small.GetRootLayer().Save()
+  for opt, val, needle in [
+    ("max_geoms", 3, "max_geoms=3"),
+    ("max_prims", 4, "max_prims=4"),
+    ("max_mesh_vertices", 8, "mesh points 12 exceeds max_mesh_vertices=8"),
+    ("max_mesh_faces", 5, "mesh faces 8 exceeds max_mesh_faces=5"),
+    ("max_total_vertices", 10, "max_total_vertices=10"),
+  ]:
+    with pytest.raises(UsdConversionError, match=needle):
+      convert_usd(tmp_path / "small.usda", tmp_path / "small.xml", ConvertConfig(collision="hull", **{opt: val}))
+  with pytest.raises(UsdConversionError, match="max_geoms must be >= 1"):
+    convert_usd(tmp_path / "small.usda", tmp_path / "small.xml", ConvertConfig(max_geoms=0))
+  convert_usd(tmp_path / "small.usda", tmp_path / "small.xml", ConvertConfig(collision="hull", max_instances=1))  # no instancer: fine
+
+
+def test_layer_name_with_newline_and_comment_end_stays_inert(tmp_path: Path) -> None:
+  """A layer file named with a newline, 'v' lines and '-->' cannot add geometry to the OBJ or break the XML."""
+  import xml.etree.ElementTree as ET
+
+  evil = "evil\nv 9 9 9\nf 1 2 3\n-->x.usda"
+  try:
+    st = new_stage(tmp_path / evil)
+  except Exception:  # pragma: no cover - a file system that refuses the name
+    pytest.skip("file system refuses newlines in names")
+  pts, faces = l_points()
+  mesh_prim(st, "/World/L", pts, faces, [])
+  st.GetRootLayer().Save()
+  out = tmp_path / "out.xml"
+  convert_usd(tmp_path / evil, out, ConvertConfig(collision="hull"))
+  root = ET.parse(out).getroot()  # well-formed
+  assert [c.tag for c in root][:1] and root.find("worldbody") is not None
+  objs = list((tmp_path / "out_assets").glob("*.obj"))
+  assert objs
+  for obj in objs:
+    lines = obj.read_text().splitlines()
+    header = [ln for ln in lines if ln.startswith("#")]
+    assert len(header) == 2 and "\n" not in header[0]
+    n_v = sum(ln.startswith("v ") for ln in lines)
+    assert n_v == int(header[1].split()[1]) and not any("9 9 9" in ln for ln in lines if ln.startswith("v "))
+  m = mujoco.MjModel.from_xml_path(str(out))
+  assert m.nmesh >= 1
+
+
+_SLOW_CONVERT = """
+import sys, time
+from pathlib import Path
+import aslam.usd.convert as C
+flag = Path(sys.argv[1])
+orig = C._verify
+def slow_verify(xml, mjwarp):  # the staging folder is written: signal the test, then hang
+  orig(xml, mjwarp)
+  flag.write_text(str(xml))
+  time.sleep(60)
+C._verify = slow_verify
+from aslam.cli import main
+main(["usd2mjcf", sys.argv[2], "-o", sys.argv[3], "--collision", "hull"])
+"""
+
+
+def test_sigterm_and_sigkill_during_conversion(l_stage: Path, tmp_path: Path) -> None:
+  import hashlib
+  import signal
+  import time
+
+  out = tmp_path / "scene.xml"
+  convert_usd(l_stage, out, ConvertConfig(collision="hull"))
+
+  def snapshot() -> dict:
+    return {
+      str(p.relative_to(tmp_path)): hashlib.sha256(p.read_bytes()).hexdigest() for p in tmp_path.rglob("*") if p.is_file() and "flag" not in p.name
+    }
+
+  before = snapshot()
+
+  def start() -> subprocess.Popen:
+    flag = tmp_path / "staged.flag"
+    flag.unlink(missing_ok=True)
+    proc = subprocess.Popen([sys.executable, "-c", _SLOW_CONVERT, str(flag), str(l_stage), str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    t0 = time.time()
+    while not flag.exists():
+      assert proc.poll() is None, proc.communicate()
+      assert time.time() - t0 < 120
+      time.sleep(0.05)
+    assert [p for p in tmp_path.iterdir() if ".usd2mjcf." in p.name], "no staging folder"
+    return proc
+
+  proc = start()
+  proc.send_signal(signal.SIGTERM)
+  _, err = proc.communicate(timeout=60)
+  assert proc.returncode == 143, err.decode()
+  assert snapshot() == before and not [p for p in tmp_path.iterdir() if ".usd2mjcf." in p.name]
+  proc = start()
+  proc.kill()
+  proc.wait(timeout=30)
+  assert [p for p in tmp_path.iterdir() if ".usd2mjcf." in p.name], "SIGKILL should leave the staging folder"
+  assert {k: v for k, v in snapshot().items() if ".usd2mjcf." not in k} == before
+  convert_usd(l_stage, out, ConvertConfig(collision="hull"))  # the next run removes the stale staging
+  assert not [p for p in tmp_path.iterdir() if ".usd2mjcf." in p.name]

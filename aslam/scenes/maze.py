@@ -38,6 +38,8 @@ from xml.sax.saxutils import quoteattr
 
 import numpy as np
 
+from aslam.safety import xml_comment_text
+
 __all__ = [
   "MazeLayout",
   "RoughWalls",
@@ -109,14 +111,6 @@ def scene_file_name(name: str) -> str:
   replaced by '_' and leading dots removed, so a name never leaves the output folder."""
   stem = re.sub(r"[^A-Za-z0-9_.-]", "_", name).lstrip(".")
   return stem[:128] or "scene"
-
-
-def xml_comment_text(text: str) -> str:
-  """``text`` safe inside an XML comment: one line, no '--' (so no '-->'), printable characters only."""
-  text = "".join(c if c.isprintable() else " " for c in text)
-  while "--" in text:
-    text = text.replace("--", "- -")
-  return text.rstrip("-")
 
 
 def _num_list(obj, n: int, what: str) -> tuple[float, ...]:

@@ -65,6 +65,18 @@ class ConvertConfig:
   """MJCF model name (default: the output file's stem)."""
   exclude: tuple[str, ...] = field(default_factory=tuple)
   """Prim path patterns (fnmatch, e.g. '/World/Lights*') to leave out with their descendants."""
+  max_prims: int = 1_000_000
+  """Most prims traversed (instance proxies and point-instanced prototypes counted each time); a larger stage is refused."""
+  max_instances: int = 100_000
+  """Most point instances over all PointInstancers; checked before any instance is expanded."""
+  max_geoms: int = 100_000
+  """Most converted shapes (each becomes one or more geoms)."""
+  max_mesh_vertices: int = 2_000_000
+  """Most points of one mesh."""
+  max_mesh_faces: int = 4_000_000
+  """Most faces (before triangulation) of one mesh."""
+  max_total_vertices: int = 20_000_000
+  """Most mesh points over the whole stage (instances counted each time)."""
 
   def validate(self) -> None:
     """Raises UsdConversionError on option values that make no sense."""
@@ -79,6 +91,9 @@ class ConvertConfig:
     bad = [p for p in self.purposes if p not in ("default", "render", "proxy", "guide")]
     if bad:
       raise UsdConversionError(f"unknown purposes {bad}: use default, render, proxy, guide")
+    for name in ("max_prims", "max_instances", "max_geoms", "max_mesh_vertices", "max_mesh_faces", "max_total_vertices"):
+      if getattr(self, name) < 1:
+        raise UsdConversionError(f"{name} must be >= 1, got {getattr(self, name)}")
     for r in self.spawn:
       if len(r) != 4 or r[2] <= r[0] or r[3] <= r[1]:
         raise UsdConversionError(f"spawn region must be [x_min, y_min, x_max, y_max] with positive area, got {r}")

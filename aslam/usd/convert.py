@@ -3,24 +3,28 @@
 The output is ``OUTPUT.xml`` and, when the scene has meshes, ``OUTPUT_assets/*.obj`` beside
 it (referenced through a relative ``meshdir``, so the file loads from any working folder).
 Everything is written into a temporary folder next to the output, compiled with MuJoCo (and
-optionally loaded by MJWarp), and only then moved into place: a failure leaves any previous
-output untouched and no partial files behind.
+optionally loaded by MJWarp), and only then moved into place: a failure, Ctrl-C or SIGTERM
+leaves any previous output untouched and no partial files behind. The staging folder's name
+carries the converter's process id (``.<stem>.usd2mjcf.<pid>.*``); a run killed with SIGKILL
+cannot remove it, so every conversion first removes such folders of processes that no longer run.
 """
 
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import tempfile
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from aslam.safety import check_writable, pid_alive, terminate_raises
 from aslam.usd.config import ConvertConfig, Diagnostics, UsdConversionError
 from aslam.usd.mjcf import SceneBuilder, build_xml, obj_text
 from aslam.usd.stage import read_stage
 
-__all__ = ["ConversionReport", "convert_usd", "ASSETS_MARKER"]
+__all__ = ["ConversionReport", "convert_usd", "clean_stale_staging", "ASSETS_MARKER"]
 
 ASSETS_MARKER = ".usd2mjcf"
 """File that marks a mesh folder as written by the converter (only such folders are replaced)."""
@@ -102,6 +106,7 @@ def convert_usd(input: str | Path, output: str | Path, cfg: ConvertConfig | None
   cfg.validate()
   src, out = Path(input).expanduser(), Path(output).expanduser()
   assets = _check_paths(src, out)
+  check_writable(out, "output", is_file=True)
   diag = Diagnostics(cfg.strict)
   scene = read_stage(src, cfg, diag)
   builder = SceneBuilder(cfg, diag)
@@ -116,11 +121,13 @@ def convert_usd(input: str | Path, output: str | Path, cfg: ConvertConfig | None
   text = build_xml(cfg.model_name or out.stem, src.name, builder.geoms, meshes, spawns, meshdir)
   created = [p for p in (out.parent, *out.parent.parents) if not p.exists()]
   out.parent.mkdir(parents=True, exist_ok=True)
-  tmp = Path(tempfile.mkdtemp(prefix=f".{out.stem}.usd2mjcf.", dir=out.parent))
+  clean_stale_staging(out.parent)
+  tmp = Path(tempfile.mkdtemp(prefix=f".{out.stem}.usd2mjcf.{os.getpid()}.", dir=out.parent))
   try:
-    size = _stage_files(tmp, out.name, text, meshes, meshdir)
-    _verify(tmp / out.name, cfg.verify_mjwarp)
-    _commit(tmp, out, assets, meshdir is not None)
+    with terminate_raises():
+      size = _stage_files(tmp, out.name, text, meshes, meshdir)
+      _verify(tmp / out.name, cfg.verify_mjwarp)
+      _commit(tmp, out, assets, meshdir is not None)
   except BaseException:
     shutil.rmtree(tmp, ignore_errors=True)
     for p in created:  # innermost first: folders this call made, if still empty
@@ -141,6 +148,23 @@ def convert_usd(input: str | Path, output: str | Path, cfg: ConvertConfig | None
     meters_per_unit=scene.meters_per_unit,
     up_axis=scene.up_axis,
   )
+
+
+_STAGING = re.compile(r"^\..*\.usd2mjcf\.(\d+)\.[^/]*$")
+
+
+def clean_stale_staging(folder: Path) -> list[Path]:
+  """Removes staging folders (``.<stem>.usd2mjcf.<pid>.*``) in ``folder`` left by conversions whose
+  process no longer runs (killed with SIGKILL); returns them."""
+  removed = []
+  if not folder.is_dir():
+    return removed
+  for p in folder.iterdir():
+    m = _STAGING.match(p.name)
+    if m and p.is_dir() and not p.is_symlink() and not pid_alive(int(m.group(1))):
+      shutil.rmtree(p, ignore_errors=True)
+      removed.append(p)
+  return removed
 
 
 def _stage_files(tmp: Path, xml_name: str, text: str, meshes: list, meshdir: str | None) -> int:

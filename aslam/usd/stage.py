@@ -143,6 +143,17 @@ class _Reader:
     self.shapes: list[Shape] = []
     self.spawns: list[tuple[str, tuple[float, float, float, float]]] = []
     self.hidden_skipped = 0
+    self.prims = self.instances = self.total_vertices = 0
+    """Counters of the size limits (ConvertConfig.max_*)."""
+
+  def _limit(self, count: int, name: str, what: str, path: str) -> None:
+    """UsdConversionError when ``count`` exceeds ``cfg.<name>``, naming the prim and the option."""
+    limit = getattr(self.cfg, name)
+    if count > limit:
+      flag = "--" + name.replace("_", "-")
+      raise UsdConversionError(
+        f"{path}: {what} {count:,} exceeds {name}={limit:,} (a size limit against hostile or runaway stages; raise it with {flag})"
+      )
 
   # --- traversal ------------------------------------------------------------------------
 
@@ -156,6 +167,8 @@ class _Reader:
       if prim.IsPseudoRoot():
         continue
       path = str(prim.GetPath())
+      self.prims += 1
+      self._limit(self.prims, "max_prims", "prims traversed", rename(path))
       if self.cfg.exclude and any(fnmatch.fnmatchcase(path, pat) for pat in self.cfg.exclude):
         it.PruneChildren()
         continue
@@ -184,6 +197,8 @@ class _Reader:
     if not targets or indices is None or len(indices) == 0:
       self.diag.warn(f"{path}: PointInstancer without prototypes or protoIndices; skipped")
       return
+    self.instances += len(indices)
+    self._limit(self.instances, "max_instances", "point instances (all PointInstancers so far)", path)
     xforms = pi.ComputeInstanceTransformsAtTime(self.time, self.time, UsdGeom.PointInstancer.IncludeProtoXform, UsdGeom.PointInstancer.IgnoreMask)
     if len(xforms) != len(indices):
       raise UsdConversionError(f"{path}: PointInstancer attributes disagree ({len(indices)} protoIndices, {len(xforms)} transforms)")
@@ -242,6 +257,7 @@ class _Reader:
     shape = self.make_shape(prim, kind, path, xf)
     if shape is None:
       return
+    self._limit(len(self.shapes) + 1, "max_geoms", "shapes", path)
     shape.rgba = self.rgba(prim)
     stack = prim.GetPrimStack()
     shape.source = f"{Path(stack[-1].layer.identifier).name}:{stack[-1].path}" if stack else path
@@ -329,6 +345,10 @@ class _Reader:
     if pts is None or len(pts) == 0 or counts is None or len(counts) == 0 or idx is None or len(idx) == 0:
       self.diag.warn(f"{path}: degenerate mesh (no points or no faces); skipped")
       return None
+    self._limit(len(pts), "max_mesh_vertices", "mesh points", path)
+    self._limit(len(counts), "max_mesh_faces", "mesh faces", path)
+    self.total_vertices += len(pts)
+    self._limit(self.total_vertices, "max_total_vertices", "mesh points over the stage", path)
     pts = np.asarray(pts, dtype=np.float64).reshape(-1, 3)
     counts = np.asarray(counts, dtype=np.int64)
     idx = np.asarray(idx, dtype=np.int64)

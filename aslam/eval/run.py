@@ -29,6 +29,7 @@ import tyro
 
 from aslam.agents import FrontierConfig, drive, make_agent
 from aslam.env import ActiveSlamEnv, EnvConfig
+from aslam.env.config import CurriculumConfig
 from aslam.eval.raster import FreeSpaceRaster, RasterConfig, scene_raster
 from aslam.metrics import SeenCells, ate_rmse, lagged_correlation, summarize, visited_cells
 from aslam.safety import atomic_path, atomic_write_text, check_writable, require, require_int
@@ -191,6 +192,7 @@ def eval_env_config(base: EnvConfig, scene: str, raster: FreeSpaceRaster, opts: 
     collision_range=opts.collision_range,
     terminate_on_contact=True,
     spawn_clearance=opts.spawn_clearance,
+    curriculum=CurriculumConfig(),  # a policy trained with a layout curriculum is evaluated on every layout
   )
 
 

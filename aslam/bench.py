@@ -297,6 +297,14 @@ def bench(
   name = wp.get_device(device).name
   print(f"device: {device} ({name}), warp {wp.__version__}, torch {torch.__version__}, date {time.strftime('%Y-%m-%d')}")
   results: dict = {"device": name, "date": time.strftime("%Y-%m-%d")}
+
+  def save() -> None:  # also after each learner variant and scaling size: a time-out keeps what was measured
+    if out is not None:
+      from aslam.safety import atomic_write_text
+
+      out.parent.mkdir(parents=True, exist_ok=True)
+      atomic_write_text(out, json.dumps(results, indent=1, default=float))
+
   if what in ("sim", "all"):
     rows = bench_sim(sizes, scene, device, list(sim_variants), reps, repeats)
     _print_table(f"simulator ({scene}; per-world layout variants: procedural)", rows)
@@ -342,14 +350,30 @@ def bench(
     from aslam.perf.learner import DEFAULT_VARIANTS, bench_learner, format_learner
 
     variants = learner_variants or (DEFAULT_VARIANTS if cuda else ("rsl-rl", "exact (graph + sync-free)"))
-    rows = bench_learner(sizes, learner_steps, variants, device, repeats=min(repeats, 3), num_mini_batches=learner_mini_batches)
+    rows = bench_learner(
+      sizes,
+      learner_steps,
+      variants,
+      device,
+      repeats=min(repeats, 3),
+      num_mini_batches=learner_mini_batches,
+      on_variant=lambda r: (results.update(learner=r), save()),
+    )
     print(f"\nlearner (PPO + GRU, {learner_steps} steps per env, {learner_mini_batches} mini-batches, FakeEnv)\n" + format_learner(rows))
     results["learner"] = rows
   if what == "scaling":
     from aslam.perf.scaling import bench_scaling, format_scaling
 
     deadline = time.time() + scaling_budget_s if scaling_budget_s > 0 else None
-    res = bench_scaling(sizes, scene, device, steps_per_env=scaling_steps, reps=reps, deadline=deadline)
+    res = bench_scaling(
+      sizes,
+      scene,
+      device,
+      steps_per_env=scaling_steps,
+      reps=reps,
+      deadline=deadline,
+      on_size=lambda p: (results.update(scaling=p["rows"], scaling_mem=p["mem"]), save()),
+    )
     print(f"\nscaling ({scene})\n" + format_scaling(res))
     results["scaling"] = res["rows"]
     results["scaling_mem"] = res["mem"]
@@ -360,10 +384,6 @@ def bench(
     rows = floor_table()
     print("\n" + format_floor(rows))
     results["floor"] = rows
-  if out is not None:
-    from aslam.safety import atomic_write_text
-
-    out.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out, json.dumps(results, indent=1, default=float))
+  save()
   if old is not None:
     print("\n" + format_comparison(compare_results(results, old), results, old))

@@ -331,7 +331,18 @@ def _main(argv: list[str]) -> None:
   ap.add_argument("--train", type=Path, help="JSON of aslam.perf.e2e (the baseline's training profile)")
   ap.add_argument("--learner", type=Path, help="aslam bench --what learner --out JSON")
   ap.add_argument("--out", type=Path)
+  ap.add_argument(
+    "--memory", action="store_true", help="print the computed device memory per env (env arrays from CPU builds, learner by formula) and exit"
+  )
   a = ap.parse_args(argv)
+  if a.memory:
+    e = env_bytes_per_env()
+    print(f"env arrays (sim, mjData, lidar, SLAM, visited cells, env state): {e / 2**20:.3f} MB per env (marginal, CPU builds)")
+    for t, m in ((512, 25), (128, 4), (64, 4)):
+      lb = learner_bytes_per_env(t, m)
+      parts = ", ".join(f"{k} {v / 2**20:.3f}" for k, v in lb.items())
+      print(f"learner at T={t}, {m} mini-batches: {parts} MB per env; total with the env {(e + sum(lb.values())) / 2**20:.3f} MB per env")
+    return
   ceil = None
   if a.measure_ceilings:
     ceil = measure_ceilings()
@@ -355,3 +366,60 @@ def _main(argv: list[str]) -> None:
 
 if __name__ == "__main__":
   _main(sys.argv[1:])
+
+
+def _array_bytes(objs) -> dict[int, int]:
+  """Bytes of the Warp arrays and torch tensors reachable as attributes of ``objs`` (one level of
+  nested plain objects too, e.g. mjData's contact and constraint structs), by data pointer."""
+  import torch
+  import warp as wp
+
+  seen: dict[int, int] = {}
+
+  def add(v) -> None:
+    if isinstance(v, wp.array) and v.ptr:
+      seen[int(v.ptr)] = max(seen.get(int(v.ptr), 0), int(v.capacity or v.size * wp.types.type_size_in_bytes(v.dtype)))
+    elif isinstance(v, torch.Tensor) and v.numel():
+      seen[v.untyped_storage().data_ptr()] = v.untyped_storage().nbytes()
+
+  def walk(o, depth: int) -> None:
+    for v in list(getattr(o, "__dict__", {}).values()):
+      if isinstance(v, (wp.array, torch.Tensor)):
+        add(v)
+      elif isinstance(v, dict):
+        for x in v.values():
+          add(x)
+      elif depth > 0 and hasattr(v, "__dict__") and not isinstance(v, type):
+        walk(v, depth - 1)
+
+  for o in objs:
+    walk(o, 2)
+  return seen
+
+
+def env_bytes_per_env(scene: str = "env1", sizes=(4, 12)) -> float:
+  """Marginal bytes per env of the training env's device arrays (sim + mjData + lidar + SLAM +
+  visited cells + env state), from two CPU builds: (bytes(N2) - bytes(N1)) / (N2 - N1)."""
+  from aslam.env import ActiveSlamEnv, EnvConfig
+  from aslam.sim import SimConfig
+
+  tot = []
+  for n in sizes:
+    env = ActiveSlamEnv(EnvConfig(sim=SimConfig(scene=scene, num_envs=n, device="cpu")))
+    objs = [env, env.sim, env.sim.d, env.sim.lidar, env.slam, env.visited, env.uncertainty]
+    tot.append(sum(_array_bytes(objs).values()))
+    del env
+  return (tot[1] - tot[0]) / (sizes[1] - sizes[0])
+
+
+def learner_bytes_per_env(
+  steps_per_env: int, num_mini_batches: int, obs: int = 130, hidden: int = 256, mlp=(256, 256), traj_per_env: float = 1.2
+) -> dict[str, float]:
+  """Bytes per env of rsl-rl's rollout storage and of one recurrent mini-batch's autograd state
+  (the peak of the update) for T = ``steps_per_env``, both models recurrent."""
+  T, f4 = steps_per_env, 4
+  per_step = obs + 2 + 1 + 1 + 1 + 1 + 1 + 1 + 4 + 2 * hidden  # obs, action, reward, done, value, log p, return, advantage, params, 2 hidden
+  storage = T * per_step * f4
+  padded_obs = T * traj_per_env * obs * f4
+  act = 2 * T * (traj_per_env * 5 * hidden + 2 * sum(mlp) + hidden) * f4  # GRU gates + output (padded), MLP in/out, unpadded latent
+  return {"storage": storage, "padded_obs": padded_obs, "update_activations": act / num_mini_batches}

@@ -126,9 +126,11 @@ def bench_learner(
   repeats: int = 3,
   num_mini_batches: int = 4,
   done_rate: float = 1 / 400,
+  on_variant=None,
 ) -> list[dict[str, Any]]:
   """Rows (stage, n, variant, ms, ...) for every size and variant (see the module docstring); a
-  variant that fails gets a row with ``error`` instead of stopping the others."""
+  variant that fails gets a row with ``error`` instead of stopping the others. ``on_variant(rows)``
+  is called after each variant (e.g. to save what a time-out would lose)."""
   from aslam.rl.config import PPOConfig
   from aslam.rl.fast import set_tf32
 
@@ -173,6 +175,8 @@ def bench_learner(
         if dev.type == "cuda":
           torch.cuda.empty_cache()
           torch.cuda.reset_peak_memory_stats(dev)
+      if on_variant is not None:
+        on_variant(rows)
   return rows
 
 

@@ -126,9 +126,10 @@ def bench_scaling(
   fast: bool = True,
   timeout_s: float = 150.0,
   deadline: float | None = None,
+  on_size=None,
 ) -> dict[str, Any]:
   """Runs ``measure_one`` for each size in a child process (see the module docstring). Returns
-  {"rows": [...], "mem": {N: {...}}, "stopped": reason or None}."""
+  {"rows": [...], "mem": {N: {...}}, "stopped": reason or None}; ``on_size(partial result)`` after each size."""
   rows: list[dict] = []
   mems: dict[int, dict] = {}
   stopped = None
@@ -171,6 +172,8 @@ def bench_scaling(
     if used:
       per_env_mb = max(used) / n
     print(f"  done scaling N={n} in {time.time() - t0:.0f} s", flush=True)
+    if on_size is not None:
+      on_size({"rows": rows, "mem": mems, "stopped": None})
   return {"rows": rows, "mem": mems, "stopped": stopped}
 
 

@@ -6,11 +6,14 @@
 # table with measured ratios. Each stage runs under its own `timeout`, so one failure leaves the
 # others' results. Writes under $OUT at most 8 files: summary.txt (the short tables, also printed
 # last), learner.json, e2e.json, scaling.json, ceilings.json, floor.json and perf_logs.tar.gz (every log).
-# TINY=1: the same stages at tiny sizes (CPU test of the script; no ceilings without CUDA).
+# TINY=1: the same stages at tiny sizes (CPU test of the script; no ceilings without CUDA). A stage
+# gets SIGTERM at its time-out (the training loop then stops at the iteration's end) and SIGKILL 15 s
+# later; learner and scaling results are saved after each variant / size.
 set -uo pipefail
 OUT=${OUT:-results/gpu}; mkdir -p "$OUT"
 BUDGET=${BUDGET:-530}
 TINY=${TINY:-0}
+SCALE=${SCALE:-$([ "$TINY" = 1 ] && echo 4 || echo 1)}  # stage time-outs x SCALE (a slow CPU for TINY)
 PY=${PYTHON:-python}
 export PYTHONUNBUFFERED=1
 LOGS="$OUT/logs"; mkdir -p "$LOGS"
@@ -19,10 +22,11 @@ left() { echo $((BUDGET - (SECONDS - start))); }
 # stage NAME SECONDS CMD...: runs CMD under timeout min(SECONDS, time left - 20), log in $LOGS/NAME.log
 stage() {
   local name=$1 want=$2; shift 2
+  want=$((want * SCALE))
   local t; t=$(( $(left) - 20 )); [ "$t" -gt "$want" ] && t=$want
   if [ "$t" -lt 10 ]; then echo "[$name] skipped: out of time" | tee "$LOGS/$name.log"; return; fi
   echo "=== [$name] timeout ${t}s: $*"
-  timeout "$t" "$@" 2>&1 | grep --line-buffered -v "^Module \|^Actor Model\|^Critic Model" > "$LOGS/$name.log"
+  timeout -k 15 "$t" "$@" 2>&1 | grep --line-buffered -v "^Module \|^Actor Model\|^Critic Model" > "$LOGS/$name.log"
   echo "=== [$name] exit ${PIPESTATUS[0]} after $((SECONDS - start)) s" | tee -a "$LOGS/$name.log"
 }
 if [ "$TINY" = 1 ]; then

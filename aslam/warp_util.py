@@ -79,7 +79,7 @@ class GraphRunner:
   def _run(self, graph, impl: Callable[[], None]) -> None:
     enclosing = _ENCLOSING.get(self.wp_device.ordinal) if self.wp_device.is_cuda else None
     if enclosing is not None:  # recorded into an enclosing capture (aslam.env.graph)
-      with wp.ScopedDevice(self.device), wp.ScopedStream(enclosing):
+      with wp.ScopedDevice(self.device), wp.ScopedStream(enclosing, sync_enter=False):
         impl()
     elif graph is not None:
       wp.capture_launch(graph, stream=wp.stream_from_torch(torch.cuda.current_stream(self.torch_device)))

@@ -202,13 +202,23 @@ class ActiveSlamEnv(VecEnv):
 
   def step_command(self, command: torch.Tensor, check_sim: bool = True) -> tuple[TensorDict, torch.Tensor, torch.Tensor, dict]:
     """``step`` from commands (N, 2) (v, w) as they are (the agents of ``aslam.agents``)."""
-    cfg, rc, sim = self.cfg, self.cfg.reward, self.sim
     prof = self.stage_times is not None
     t = self._tick(None, 0.0) if prof else 0.0
-    self.command.copy_(command.to(self.device, torch.float32))
-    sim.step(self.command, check=check_sim)
+    self._step_sim(command, check_sim)
     if prof:
       t = self._tick("sim", t)
+    return self._step_rest(t)
+
+  def _step_sim(self, command: torch.Tensor, check_sim: bool = True) -> None:
+    """The first part of a step: the command and the sim's step (its own CUDA graph)."""
+    self.command.copy_(command.to(self.device, torch.float32))
+    self.sim.step(self.command, check=check_sim)
+
+  def _step_rest(self, t: float = 0.0) -> tuple[TensorDict, torch.Tensor, torch.Tensor, dict]:
+    """The rest of a step after the sim (SLAM, U, visited cells, reward, statistics, resets,
+    observation): plain kernels only, what ``aslam.env.graph`` captures as one CUDA graph."""
+    cfg, rc, sim = self.cfg, self.cfg.reward, self.sim
+    prof = self.stage_times is not None
     poses, cov = self.slam.step(sim.ranges, sim.odom)
     if prof:
       t = self._tick("slam", t)

@@ -1,15 +1,21 @@
-"""``GraphedEnvStep``: ``ActiveSlamEnv.step`` (sim + lidar + SLAM + U / reward + resets + observation)
-captured as one CUDA graph and replayed (issue 19, ``TrainConfig.fast.graph_env``).
+"""``GraphedEnvStep``: ``ActiveSlamEnv.step`` with everything after the sim (SLAM, U, visited
+cells, reward, statistics, resets, observation) captured as one CUDA graph and replayed (issue 19,
+``TrainConfig.fast.graph_env``).
+
+The sim's step is launched as its own Warp graph first: MJWarp's solver loop and collision
+dispatch are conditional graph nodes (``wp.capture_while`` / ``capture_if``), which Warp builds by
+pausing and resuming the capture; inside a torch capture that would change the capture id torch's
+allocator routes by, and a graph with conditional nodes cannot be a child graph either. The rest
+holds plain kernels only: the SLAM's and the resets' Warp launches are recorded into the torch
+graph (``aslam.warp_util.enclosing_capture``) instead of launching their own graphs.
 
 The env's step is capture-safe by construction: every persistent tensor is written in place, no
-step reads the device from the host (resets are masked, spawn poses drawn on the device), and the
-sim's and the SLAM's Warp launch sequences are recorded into the enclosing graph
-(``aslam.warp_util.enclosing_capture``) instead of launching their own graphs. What a graph cannot
-hold runs between replays: the sim's overflow check (a host readback every
+step reads the device from the host (resets are masked, spawn poses drawn on the device). What a
+graph cannot hold runs between replays: the sim's overflow check (a host readback every
 ``SimConfig.overflow_check_every`` steps).
 
 The first ``step`` runs eagerly (it loads every kernel); the capture happens on the second. On
-the CPU every step runs eagerly: the same function as the captured one (tests/test_fast.py).
+the CPU every step runs eagerly: the same functions as the captured ones (tests/test_env_graph.py).
 Outputs are the captured step's tensors, overwritten by the next replay: copy what must outlive it.
 """
 
@@ -17,6 +23,7 @@ from __future__ import annotations
 
 import torch
 
+from aslam.env.config import action_to_command
 from aslam.warp_util import enclosing_capture
 
 __all__ = ["GraphedEnvStep"]
@@ -32,7 +39,6 @@ class GraphedEnvStep:
 
   def __init__(self, env, capture: bool = True):
     self.env = env
-    self.actions = torch.zeros(env.num_envs, env.num_actions, device=env.device)
     self.capture = capture and env.device.type == "cuda"
     self.graph: torch.cuda.CUDAGraph | None = None
     self.out: tuple | None = None
@@ -41,8 +47,8 @@ class GraphedEnvStep:
     """Why the capture failed (then every step runs eagerly), or None."""
     self._check_every = max(1, int(env.sim.cfg.overflow_check_every))
 
-  def _step(self) -> None:
-    self.out = self.env.step(self.actions, check_sim=False)
+  def _rest(self) -> None:
+    self.out = self.env._step_rest()
 
   def _capture(self) -> None:
     env = self.env
@@ -54,13 +60,17 @@ class GraphedEnvStep:
         g.register_generator_state(gen)
     torch.cuda.synchronize(env.device)
     with torch.cuda.graph(g, capture_error_mode="thread_local"), enclosing_capture(env.device):
-      self._step()
+      self._rest()
     self.graph = g
 
   def step(self, actions: torch.Tensor):
     """One control step (captured on the second call on CUDA); returns env.step's tuple."""
-    self.actions.copy_(actions)
-    prof = self.env.stage_times is not None  # profiling syncs inside the step: never capture then
+    env = self.env
+    prof = env.stage_times is not None  # profiling syncs inside the step: never capture then
+    t0 = env._tick(None, 0.0) if prof else 0.0
+    env._step_sim(action_to_command(actions.to(env.device, torch.float32), env.cfg.action), check_sim=False)
+    if prof:
+      t0 = env._tick("sim", t0)
     if self.capture and self.graph is None and self.steps > 0 and not prof:
       try:
         self._capture()
@@ -69,12 +79,11 @@ class GraphedEnvStep:
         self.capture_error = f"{type(e).__name__}: {e}"
         print(f"GraphedEnvStep: capture failed, stepping eagerly ({self.capture_error})", flush=True)
     if self.graph is not None:
-      t0 = self.env._tick(None, 0.0) if prof else 0.0
       self.graph.replay()
-      if prof:  # one stage: the whole captured step
-        self.env._tick("step (graph)", t0)
+      if prof:  # one stage: everything after the sim
+        env._tick("after sim (graph)", t0)
     else:
-      self._step()
+      self.out = env._step_rest(t0)
     self.steps += 1
     if self.steps % self._check_every == 0:
       self.env.sim.check()

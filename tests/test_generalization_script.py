@@ -18,13 +18,15 @@ def test_generalization_script_tiny(tmp_path):
   env = dict(os.environ, TINY="1", OUT=str(tmp_path / "out"), RUNS=str(tmp_path / "runs"), EVALS=str(tmp_path / "eval"))
   env["PY"] = f"env PYTHONPATH={REPO} {sys.executable}"
   env["SCENES_TINY"] = "procedural:test:2"
-  r = subprocess.run(["bash", str(REPO / "tools/gpu/generalization.sh")], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
+  r = subprocess.run(["bash", str(REPO / "tools/gpu/generalization.sh")], cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
   assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
   out = tmp_path / "out"
-  for name in ("run_env1.tgz", "run_procgen.tgz", "eval.tgz", "generalization.log"):
+  for name in ("run_env1.tgz", "run_procgen.tgz", "eval.tgz", "generalization.log", "generalization_report.md"):
     assert (out / name).is_file(), name
   with tarfile.open(out / "eval.tgz") as t:
     assert any(n.endswith("gen_procedural_test_2/metrics.json") for n in t.getnames())
+  text = (out / "generalization_report.md").read_text()
+  assert "procedural policy" in text and "env1-only policy" in text and "frontier" in text and "procedural:test:2" in text
   # a second call finds both trained and the evaluation done: nothing is redone
-  r2 = subprocess.run(["bash", str(REPO / "tools/gpu/generalization.sh")], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+  r2 = subprocess.run(["bash", str(REPO / "tools/gpu/generalization.sh")], cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
   assert r2.returncode == 0 and "env1: trained" in r2.stdout and "procgen: trained" in r2.stdout and "done earlier" in r2.stdout

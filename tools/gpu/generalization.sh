@@ -10,7 +10,8 @@
 #      explorer on each scene of SCENES (env2 env3 warehouse procedural:test), one scene per eval,
 #      each skipped when done earlier and bounded by the time left;
 #   3. copy out: $OUT/run_<run>.tgz (newest checkpoint, config, events, log) for the next call,
-#      $OUT/eval.tgz (every finished evaluation), $OUT/generalization.log.
+#      $OUT/eval.tgz (every finished evaluation), $OUT/generalization_report.md (tools/generalization_report.py),
+#      $OUT/generalization.log.
 # Usage (device):  BUDGET=560 bash tools/gpu/generalization.sh
 # CPU smoke test (tests/test_generalization_script.py): TINY=1 OUT=/tmp/x bash tools/gpu/generalization.sh
 set -uo pipefail
@@ -103,6 +104,9 @@ if [ "$all_trained" = "1" ] || [ "${EVAL_FORCE:-0}" = "1" ]; then
 else
   log "evaluation waits until both runs are trained (EVAL_FORCE=1 evaluates what there is)"
 fi
-if ls "$EVALS"/*/metrics.json >/dev/null 2>&1; then (cd "$EVALS" && tar -czf "$OUT/eval.tgz" .) && log "packed evaluations -> eval.tgz"; fi
+if ls "$EVALS"/*/metrics.json >/dev/null 2>&1; then
+  (cd "$EVALS" && tar -czf "$OUT/eval.tgz" .) && log "packed evaluations -> eval.tgz"
+  $PY tools/generalization_report.py "$EVALS" --out "$OUT/generalization_report.md" >>"$LOG" 2>&1 && log "report -> generalization_report.md"
+fi
 log "done; $(left)s of the budget unused"
 ls -la "$OUT" | tee -a "$LOG"

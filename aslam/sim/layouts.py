@@ -28,7 +28,6 @@ robot's footprint radius around the lidar plus ``margin``.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import tempfile
 from dataclasses import dataclass, field
@@ -768,7 +767,3 @@ class PoolLidar:
       device=self.device,
     )
     wp.launch(_min_range, dim=self.nworld, inputs=[cfg.n_beams, self.ranges, mask], outputs=[self.min_range], device=self.device)
-
-
-def replace_layouts(cfg: LayoutPoolConfig, **kw) -> LayoutPoolConfig:
-  return dataclasses.replace(cfg, **kw)

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from aslam.ros2 import msgs as M
+from aslam.ros2.convert import grid_values
 from aslam.ros2.transport import LATCHED_QOS, CycloneTransport, loopback_config
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -52,7 +53,7 @@ def test_sim_and_explorer_close_the_loop_on_loopback(tmp_path):
   exp_cmd = [*py, "ros2", "explore", "--policy", "env1_uncertainty", "--duration", "80", "--domain-id", str(domain), "--stats-out", str(exp_out)]
   maps: list[int] = []
   tr = CycloneTransport(domain, loopback_config())
-  tr.subscribe("/map", M.OccupancyGrid, LATCHED_QOS, lambda m: maps.append(int(np.count_nonzero(np.asarray(m.data, dtype=np.int8) >= 0))))
+  tr.subscribe("/map", M.OccupancyGrid, LATCHED_QOS, lambda m: maps.append(int(np.count_nonzero(grid_values(m) >= 0))))
   procs = []
   try:
     procs.append(subprocess.Popen(sim_cmd, env=env, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True))

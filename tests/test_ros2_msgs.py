@@ -56,6 +56,8 @@ def _random(ts, name: str, rng: np.random.Generator):
         ours[fname], theirs[fname] = [p[0] for p in pairs], [p[1] for p in pairs]
       else:
         ours[fname], theirs[fname] = _value(rng, sub_spec[0], n)
+        if name == "nav_msgs/msg/OccupancyGrid" and fname == "data":  # declared byte here (see msgs.OccupancyGrid)
+          ours[fname] = [v & 0xFF for v in ours[fname]]
     else:
       raise AssertionError(f"{name}.{fname}: unhandled node type {kind}")
   return ours_cls(**ours), ts.types[name](**theirs)

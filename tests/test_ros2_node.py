@@ -16,7 +16,7 @@ import pytest
 
 from aslam.lidar import LidarConfig
 from aslam.ros2 import msgs as M
-from aslam.ros2.convert import MalformedMessage, ScanResampler, between, compose, make_scan, map_to_odom, occupancy_grid, odometry_pose
+from aslam.ros2.convert import MalformedMessage, ScanResampler, between, compose, grid_values, make_scan, map_to_odom, occupancy_grid, odometry_pose
 from aslam.ros2.explore import ExploreConfig, ExploreNode
 from aslam.ros2.policy import load_explorer
 from aslam.ros2.transport import RELIABLE_QOS, SENSOR_QOS, CycloneTransport, MemoryTransport, dds_topic, loopback_config
@@ -142,7 +142,8 @@ def test_occupancy_grid_layout():
   og = occupancy_grid(lo, (-1.0, 2.0), 0.1, 3.0)
   assert (og.info.width, og.info.height) == (4, 3) and og.info.resolution == pytest.approx(0.1)
   assert (og.info.origin.position.x, og.info.origin.position.y) == (-1.0, 2.0)
-  d = np.array(og.data).reshape(3, 4)
+  d = grid_values(og)
+  assert d.shape == (3, 4) and d.dtype == np.int8
   assert d[0, 1] == 99 and d[2, 3] == 1 and (d == -1).sum() == 10
   assert M.OccupancyGrid.deserialize(og.serialize()).data == og.data
 
@@ -389,9 +390,12 @@ def test_rclpy_message_copy_round_trips():
   try:
     msg = M.TFMessage(transforms=[M.TransformStamped(header=M.Header(stamp=M.stamp(1.5), frame_id="odom"), child_frame_id="base")])
     scan = M.LaserScan(header=M.Header(frame_id="s"), angle_min=-1.0, ranges=[1.0, 2.0], intensities=[])
-    for m in (msg, scan, M.Odometry(child_frame_id="b")):
+    grid = M.OccupancyGrid(data=[0, 100, 255])
+    for m in (msg, scan, M.Odometry(child_frame_id="b"), grid):
       r = T._to_rclpy(m, standin(M.ros_type(type(m))))
       assert type(r).__name__ == type(m).__name__
+      if m is grid:
+        assert r.data == [0, 100, -1], "int8 on the rclpy side"
       back = T._from_rclpy(r, type(m))
       assert back.serialize() == m.serialize()
   finally:

@@ -44,6 +44,7 @@ __all__ = [
   "pose_covariance_ros",
   "pose_covariance_body",
   "occupancy_grid",
+  "grid_values",
   "map_to_odom",
   "between",
   "compose",
@@ -243,8 +244,14 @@ def occupancy_grid(
       height=h,
       origin=M.Pose(position=M.Point(x=float(origin[0]), y=float(origin[1]), z=0.0)),
     ),
-    data=p.ravel().tolist(),
+    data=p.ravel().view(np.uint8).tolist(),
   )
+
+
+def grid_values(grid: M.OccupancyGrid) -> np.ndarray:
+  """The (height, width) int8 occupancy of an OccupancyGrid (-1 unknown, 0..100 %)."""
+  d = np.asarray(grid.data, dtype=np.uint8).view(np.int8)
+  return d.reshape(int(grid.info.height), int(grid.info.width))
 
 
 def transform(parent: str, child: str, pose: np.ndarray, t: float) -> M.TransformStamped:

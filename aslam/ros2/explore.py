@@ -50,6 +50,7 @@ from aslam.ros2.convert import (
   ScanResampler,
   between,
   compose,
+  grid_values,
   map_to_odom,
   occupancy_grid,
   odometry_pose,
@@ -397,7 +398,7 @@ class ExploreNode:
     if self.counts["slam_steps"] % cfg.map_every == 0:
       grid = self._slam.logodds[0].numpy()
       og = occupancy_grid(grid, self._slam.grid_origin, self._slam.cfg.resolution, t, cfg.map_frame)
-      self.map_known = int(np.count_nonzero(np.asarray(og.data) >= 0))
+      self.map_known = int(np.count_nonzero(grid_values(og) >= 0))
       self._map_pub.publish(og)
       self.counts["map"] += 1
 

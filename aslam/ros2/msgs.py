@@ -197,11 +197,17 @@ class MapMetaData(IdlStruct, typename="nav_msgs::msg::dds_::MapMetaData_"):
 
 @dataclass
 class OccupancyGrid(IdlStruct, typename="nav_msgs::msg::dds_::OccupancyGrid_"):
-  """nav_msgs/msg/OccupancyGrid: row-major ``data`` (rows along y), 0..100 occupancy %, -1 unknown."""
+  """nav_msgs/msg/OccupancyGrid: row-major ``data`` (rows along y), 0..100 occupancy %, -1 unknown.
+
+  ROS declares ``int8[] data``; here it is ``byte`` (octet): the same bytes on the wire, but the
+  XTypes type object then says TK_BYTE, which Cyclone DDS 0.10 (the DDS of ROS 2 Humble and Jazzy)
+  knows, while TK_INT8 (XTypes 1.3) makes a 0.10 peer fail on discovery
+  (tests/test_ros2_interop.py). Values are 0..255 here: -1 (unknown) reads 255;
+  ``aslam.ros2.convert.grid_values`` gives the int8 view."""
 
   header: Header = field(default_factory=Header)
   info: MapMetaData = field(default_factory=MapMetaData)
-  data: t.sequence[t.int8] = field(default_factory=list)
+  data: t.sequence[t.byte] = field(default_factory=list)
 
 
 @dataclass

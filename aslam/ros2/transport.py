@@ -26,7 +26,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
-from aslam.ros2.msgs import ros_type
+from aslam.ros2.msgs import OccupancyGrid, ros_type
 
 __all__ = [
   "QosProfile",
@@ -291,6 +291,8 @@ def _to_rclpy(msg: Any, cls: type) -> Any:
     elif isinstance(v, list) and v and dataclasses.is_dataclass(v[0]):
       item_cls = _rclpy_class(ros_type(type(v[0])))
       v = [_to_rclpy(x, item_cls) for x in v]
+    elif isinstance(msg, OccupancyGrid) and f.name == "data":  # byte here, int8 in ROS (msgs.OccupancyGrid)
+      v = [x - 256 if x > 127 else x for x in v]
     setattr(out, f.name, v)
   return out
 
@@ -314,6 +316,8 @@ def _from_rclpy(obj: Any, cls: type) -> Any:
       v = v.tolist()
     elif isinstance(v, (tuple, bytes, bytearray)):
       v = list(v)
+    if cls is OccupancyGrid and f.name == "data":
+      v = [x & 0xFF for x in v]
     kwargs[f.name] = v
   return cls(**kwargs)
 

@@ -299,7 +299,10 @@ class ActiveSlamEnv(VecEnv):
     return torch.as_tensor(poses, dtype=torch.float32, device=self.device)
 
   def sample_spawn(self, count: int) -> torch.Tensor:
-    """``count`` spawn poses (x, y, yaw) drawn uniformly from ``spawn_poses`` on the device (no sync)."""
+    """``count`` spawn poses (x, y, yaw) drawn uniformly from ``spawn_poses`` on the device (no sync); with
+    per-world layouts one per env (count must be N) from its next layout's pool."""
+    if self.sim.layouts is not None:
+      return self.sim.sample_spawn(count)
     idx = torch.randint(len(self.spawn_poses), (count,), generator=self._gen, device=self.device)
     return self.spawn_poses[idx]
 

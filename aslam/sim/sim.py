@@ -329,7 +329,12 @@ class BatchSim(GraphRunner):
       self.check()
 
   def sample_spawn(self, count: int) -> torch.Tensor:
-    """``count`` collision-free spawn poses (x, y, yaw) on the device."""
+    """``count`` collision-free spawn poses (x, y, yaw) on the device. With per-world layouts: one pose
+    per world (count must be N) from the pool of the world's next layout."""
+    if self.layouts is not None:
+      if count != self.num_envs:
+        raise ValueError(f"per-world layouts: sample_spawn gives one pose per world, count must be {self.num_envs}, got {count}")
+      return self.layouts.sample_spawn()
     idx = torch.randint(len(self.spawn_poses), (count,), generator=self._gen, device=self.torch_device)
     return self.spawn_poses[idx]
 

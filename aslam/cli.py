@@ -12,7 +12,11 @@ import sys
 
 # name -> (module, function, one-line help)
 COMMANDS: dict[str, tuple[str, str, str]] = {
-  "demo": ("aslam.demo", "demo", "Run the demo: robots in env1, write a PNG of walls, trajectories and scans."),
+  "demo": (
+    "aslam.demo",
+    "demo",
+    "The shipped policy beside the frontier explorer in env2 (unseen in training): SLAM maps, trajectories, explored % over time.",
+  ),
   "bench": ("aslam.bench", "bench", "Benchmarks that print tables (--what sim, slam, accuracy or all; training throughput: aslam train --bench)."),
   "maze2mjcf": ("aslam.scenes.cli", "maze2mjcf", "Maze layout JSON -> MJCF scenes."),
   "procgen": ("aslam.scenes.cli", "procgen", "Procedural layouts (train or held-out test seeds) -> a layout JSON (and MJCF, PNG)."),

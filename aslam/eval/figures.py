@@ -19,7 +19,19 @@ from typing import Annotated
 import numpy as np
 import tyro
 
-__all__ = ["plot_maps", "plot_error_u", "plot_coverage", "write_figures", "training_scalars", "plot_training", "DEFAULT_TAGS"]
+__all__ = [
+  "draw_map",
+  "draw_coverage",
+  "best_run_panel",
+  "plot_maps",
+  "plot_side_by_side",
+  "plot_error_u",
+  "plot_coverage",
+  "write_figures",
+  "training_scalars",
+  "plot_training",
+  "DEFAULT_TAGS",
+]
 
 DEFAULT_TAGS = (
   "Episode/return",
@@ -57,45 +69,67 @@ def _save(fig, path: Path) -> Path:
   return path
 
 
-def plot_maps(path: Path, panels: list[dict], title: str = "") -> Path:
-  """One panel per dict: ``logodds`` (H, W) over ``extent`` (x0, x1, y0, y1), trajectories ``gt`` and
+def draw_map(ax, p: dict) -> None:
+  """One map panel on ``ax``: ``logodds`` (H, W) over ``extent`` (x0, x1, y0, y1), trajectories ``gt`` and
   optional ``est`` (T, >=2), optional ``segments`` (S, 4) of the true scene, ``title``, ``collided``."""
+  from matplotlib.collections import LineCollection
+
+  lo, gt = np.asarray(p["logodds"]), np.asarray(p["gt"])
+  if lo.size == 0 or len(gt) == 0:
+    raise ValueError("plot_maps: a panel has an empty map or trajectory")
+  occ = 1.0 / (1.0 + np.exp(-np.clip(lo, -50, 50)))
+  ax.imshow(occ, origin="lower", extent=p["extent"], cmap="gray_r", vmin=0.0, vmax=1.0, interpolation="nearest")
+  seg = p.get("segments")
+  if seg is not None and len(seg):
+    ax.add_collection(LineCollection(np.asarray(seg).reshape(-1, 2, 2), colors="tab:blue", linewidths=0.5, alpha=0.6, label="true walls"))
+  if p.get("est") is not None:
+    est = np.asarray(p["est"])
+    ax.plot(est[:, 0], est[:, 1], "--", color="tab:red", lw=0.9, label="SLAM estimate")
+  ax.plot(gt[:, 0], gt[:, 1], "-", color="tab:green", lw=1.2, label="ground truth")
+  ax.plot(gt[0, 0], gt[0, 1], "o", color="tab:orange", ms=9, mec="k", label="start")
+  ax.plot(gt[-1, 0], gt[-1, 1], "X" if p.get("collided") else "s", color="k", ms=8, label="collision" if p.get("collided") else "end")
+  if seg is not None and len(seg):
+    pts = np.asarray(seg).reshape(-1, 2)
+    lo_xy, hi_xy = pts.min(0) - 0.3, pts.max(0) + 0.3
+    ax.set_xlim(lo_xy[0], hi_xy[0])
+    ax.set_ylim(lo_xy[1], hi_xy[1])
+  ax.set_aspect("equal")
+  ax.set_xlabel("x (m)")
+  ax.set_ylabel("y (m)")
+  ax.set_title(p.get("title", ""), fontsize=9)
+  ax.legend(loc="upper right", fontsize=7)
+
+
+def plot_maps(path: Path, panels: list[dict], title: str = "") -> Path:
+  """One ``draw_map`` panel per dict, side by side."""
   if not panels:
     raise ValueError("plot_maps: no panels")
   plt = _plt()
-  from matplotlib.collections import LineCollection
-
   k = len(panels)
   fig, axes = plt.subplots(1, k, figsize=(6 * k, 6.2), dpi=110, squeeze=False)
   for ax, p in zip(axes[0], panels):
-    lo, gt = np.asarray(p["logodds"]), np.asarray(p["gt"])
-    if lo.size == 0 or len(gt) == 0:
-      raise ValueError("plot_maps: a panel has an empty map or trajectory")
-    occ = 1.0 / (1.0 + np.exp(-np.clip(lo, -50, 50)))
-    ax.imshow(occ, origin="lower", extent=p["extent"], cmap="gray_r", vmin=0.0, vmax=1.0, interpolation="nearest")
-    seg = p.get("segments")
-    if seg is not None and len(seg):
-      ax.add_collection(LineCollection(np.asarray(seg).reshape(-1, 2, 2), colors="tab:blue", linewidths=0.5, alpha=0.6, label="true walls"))
-    if p.get("est") is not None:
-      est = np.asarray(p["est"])
-      ax.plot(est[:, 0], est[:, 1], "--", color="tab:red", lw=0.9, label="SLAM estimate")
-    ax.plot(gt[:, 0], gt[:, 1], "-", color="tab:green", lw=1.2, label="ground truth")
-    ax.plot(gt[0, 0], gt[0, 1], "o", color="tab:orange", ms=9, mec="k", label="start")
-    ax.plot(gt[-1, 0], gt[-1, 1], "X" if p.get("collided") else "s", color="k", ms=8, label="collision" if p.get("collided") else "end")
-    if seg is not None and len(seg):
-      pts = np.asarray(seg).reshape(-1, 2)
-      lo_xy, hi_xy = pts.min(0) - 0.3, pts.max(0) + 0.3
-      ax.set_xlim(lo_xy[0], hi_xy[0])
-      ax.set_ylim(lo_xy[1], hi_xy[1])
-    ax.set_aspect("equal")
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("y (m)")
-    ax.set_title(p.get("title", ""), fontsize=9)
-    ax.legend(loc="upper right", fontsize=7)
+    draw_map(ax, p)
   if title:
     fig.suptitle(title, fontsize=11)
   fig.tight_layout(rect=(0, 0, 1, 0.95) if title else None)
   return _save(fig, path)
+
+
+def best_run_panel(r, segments=None) -> dict | None:
+  """The ``draw_map`` panel of a SceneResult's best run (None without a map)."""
+  b = r.best_run
+  n = int(r.length[b])
+  if r.best_map.size == 0:
+    return None
+  return {
+    "logodds": r.best_map,
+    "extent": r.map_extent,
+    "gt": r.gt[: n + 1, b],
+    "est": r.est[: n + 1, b],
+    "segments": segments,
+    "collided": bool(r.collided[b]),
+    "title": f"{r.agent}: best of {r.runs} runs (run {b}), {n} steps\nexplored {r.explored_pct[b]:.1f}%, {r.cells[b]} cells, ATE {r.ate_rmse[b]:.3f} m",
+  }
 
 
 def plot_error_u(path: Path, err: np.ndarray, u: np.ndarray, lag: int, r: float, dt: float = 0.1, title: str = "") -> Path:
@@ -126,12 +160,10 @@ def plot_error_u(path: Path, err: np.ndarray, u: np.ndarray, lag: int, r: float,
   return _save(fig, path)
 
 
-def plot_coverage(path: Path, curves: dict[str, tuple[np.ndarray, np.ndarray]], title: str = "") -> Path:
-  """Explored % against steps: ``curves[agent] = (steps (K,), explored (K, N))``."""
+def draw_coverage(ax, curves: dict[str, tuple[np.ndarray, np.ndarray]], title: str = "") -> None:
+  """Explored % against steps on ``ax``: ``curves[agent] = (steps (K,), explored (K, N))``, mean and sd over runs."""
   if not curves:
     raise ValueError("plot_coverage: no curves")
-  plt = _plt()
-  fig, ax = plt.subplots(figsize=(7, 4.5), dpi=110)
   for name, (steps, val) in curves.items():
     val = np.asarray(val, dtype=np.float64).reshape(len(steps), -1)
     if val.size == 0:
@@ -145,7 +177,34 @@ def plot_coverage(path: Path, curves: dict[str, tuple[np.ndarray, np.ndarray]], 
   ax.grid(alpha=0.3)
   ax.legend(fontsize=8)
   ax.set_title(title, fontsize=10)
+
+
+def plot_coverage(path: Path, curves: dict[str, tuple[np.ndarray, np.ndarray]], title: str = "") -> Path:
+  """``draw_coverage`` in its own figure."""
+  if not curves:
+    raise ValueError("plot_coverage: no curves")
+  plt = _plt()
+  fig, ax = plt.subplots(figsize=(7, 4.5), dpi=110)
+  draw_coverage(ax, curves, title)
   fig.tight_layout()
+  return _save(fig, path)
+
+
+def plot_side_by_side(path: Path, results: list, segments=None, title: str = "") -> Path:
+  """One figure: the best run's SLAM map and trajectories of every SceneResult, and their explored-%
+  curves (``aslam demo``)."""
+  panels = [p for p in (best_run_panel(r, segments) for r in results) if p is not None]
+  if not panels:
+    raise ValueError("plot_side_by_side: no result has a map")
+  plt = _plt()
+  k = len(panels)
+  fig, axes = plt.subplots(1, k + 1, figsize=(6 * k + 7, 6.2), dpi=110, squeeze=False, gridspec_kw={"width_ratios": [1] * k + [1.1]})
+  for ax, p in zip(axes[0], panels):
+    draw_map(ax, p)
+  draw_coverage(axes[0, -1], {r.agent: (r.curve_steps, r.curve) for r in results}, title="explored area over time")
+  if title:
+    fig.suptitle(title, fontsize=11)
+  fig.tight_layout(rect=(0, 0, 1, 0.95) if title else None)
   return _save(fig, path)
 
 
@@ -162,23 +221,7 @@ def write_figures(out: Path, results, opts) -> list[Path]:
       seg = scene_raster(scene, opts.raster).segments
     except Exception:
       pass
-    panels = []
-    for r in rows:
-      b = r.best_run
-      n = int(r.length[b])
-      if r.best_map.size == 0:
-        continue
-      panels.append(
-        {
-          "logodds": r.best_map,
-          "extent": r.map_extent,
-          "gt": r.gt[: n + 1, b],
-          "est": r.est[: n + 1, b],
-          "segments": seg,
-          "collided": bool(r.collided[b]),
-          "title": f"{r.agent}: best of {r.runs} runs (run {b}), {n} steps\nexplored {r.explored_pct[b]:.1f}%, {r.cells[b]} cells, ATE {r.ate_rmse[b]:.3f} m",
-        }
-      )
+    panels = [p for p in (best_run_panel(r, seg) for r in rows) if p is not None]
     if panels:
       written.append(plot_maps(out / f"map_{slug(scene)}.png", panels, title=f"{scene}: SLAM occupancy grid, start and trajectory"))
     written.append(

@@ -41,7 +41,7 @@ import numpy as np
 from scipy import ndimage
 
 from aslam.lidar import static_scene_triangles
-from aslam.scenes.registry import compose_scene, resolve_scene, robot_index, robot_path, spawn_regions
+from aslam.scenes.registry import compose_scene, obstacle_extent, resolve_scene, robot_index, robot_path, spawn_regions
 
 __all__ = ["RasterConfig", "FreeSpaceRaster", "slice_triangles", "fill_cross_sections", "build_raster", "scene_raster", "scene_key", "cache_dir"]
 
@@ -263,6 +263,12 @@ def build_raster(model: mujoco.MjModel, cfg: RasterConfig = RasterConfig(), z: f
   seed_labels = seed_labels[seed_labels > 0]
   if len(regions) == 0:
     seed_labels = np.setdiff1d(seed_labels, border)
+    ext = obstacle_extent(model, robot_body)
+    if len(seed_labels) == 0 and ext is not None:  # an open scene: the free space within the obstacles' extent, as the sim spawns there
+      x_lo, y_lo, x_hi, y_hi = ext
+      inside = (xc >= x_lo) & (xc <= x_hi) & (yc >= y_lo) & (yc <= y_hi) & passable & (clear >= cfg.seed_clearance)
+      seed_labels = np.unique(labels[inside])
+      seed_labels = seed_labels[seed_labels > 0]
   if len(seed_labels) == 0:
     raise ValueError("raster: no free space found to seed the flood fill (spawn regions inside obstacles?)")
   core = np.isin(labels, seed_labels)

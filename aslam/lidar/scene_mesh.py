@@ -4,8 +4,10 @@ Every world holds the same static scene, so one BVH serves all worlds: a ray of 
 only needs the robot's pose of world w. Primitives are triangulated (boxes and meshes
 exactly; cylinders, spheres, capsules and ellipsoids as polygons with ``segments``
 vertices per circle, whose radial error is at most r * (1 - cos(pi / segments)), 0.12 % of
-r at 64). Planes and height fields are skipped with a warning: a horizontal plane is never
-hit by the horizontal lidar, and height fields are not supported.
+r at 64). Height fields become their triangulated surface plus vertical skirts down to their
+base. Planes: one facing up (a floor, within 8 deg) is skipped, as the horizontal lidar never
+hits it; any other plane (a wall) becomes a rectangle of its size, an infinite one
+``INFINITE_PLANE`` m on a side. Only SDF geoms (user plugins) are skipped, with a warning.
 """
 
 from __future__ import annotations
@@ -15,7 +17,10 @@ import warnings
 import mujoco
 import numpy as np
 
-__all__ = ["static_scene_triangles"]
+__all__ = ["static_scene_triangles", "INFINITE_PLANE"]
+
+INFINITE_PLANE = 100.0
+"""Side (m) of the square that stands for an infinite plane (MJCF size 0): far beyond the lidar's range."""
 
 _BOX_FACES = np.array(
   [[0, 2, 1], [1, 2, 3], [4, 5, 6], [5, 7, 6], [0, 1, 4], [1, 5, 4], [2, 6, 3], [3, 6, 7], [0, 4, 2], [2, 4, 6], [1, 3, 5], [3, 7, 5]],
@@ -78,6 +83,44 @@ def _capsule(size: np.ndarray, segments: int) -> tuple[np.ndarray, np.ndarray]:
   return _revolve(prof, segments)
 
 
+def _plane(size: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+  hx = size[0] if size[0] > 0 else INFINITE_PLANE / 2
+  hy = size[1] if size[1] > 0 else INFINITE_PLANE / 2
+  v = np.array([[-hx, -hy, 0.0], [hx, -hy, 0.0], [hx, hy, 0.0], [-hx, hy, 0.0]])
+  return v, np.array([[0, 1, 2], [0, 2, 3]], dtype=np.int64)
+
+
+def _hfield(model: mujoco.MjModel, hid: int) -> tuple[np.ndarray, np.ndarray]:
+  """Surface of a height field (nrow x ncol samples over [-rx, rx] x [-ry, ry], heights
+  elevation * data) and its four side skirts down to -base (MuJoCo's hfield geometry)."""
+  rx, ry, top, base = (float(x) for x in model.hfield_size[hid])
+  nr, nc = int(model.hfield_nrow[hid]), int(model.hfield_ncol[hid])
+  adr = int(model.hfield_adr[hid])
+  z = model.hfield_data[adr : adr + nr * nc].reshape(nr, nc).astype(np.float64) * top
+  xs, ys = np.linspace(-rx, rx, nc), np.linspace(-ry, ry, nr)
+  gx, gy = np.meshgrid(xs, ys)
+  verts = [np.stack([gx.ravel(), gy.ravel(), z.ravel()], axis=1)]
+  i, j = np.mgrid[0 : nr - 1, 0 : nc - 1]
+  a, b, c, d = i * nc + j, i * nc + j + 1, (i + 1) * nc + j, (i + 1) * nc + j + 1
+  faces = [np.stack([a, b, d], -1).reshape(-1, 3), np.stack([a, d, c], -1).reshape(-1, 3)]
+  n = nr * nc
+  border = (
+    list(range(nc))
+    + [r * nc + nc - 1 for r in range(1, nr)]
+    + [(nr - 1) * nc + k for k in range(nc - 2, -1, -1)]
+    + [r * nc for r in range(nr - 2, 0, -1)]
+  )
+  top_v = verts[0][border]
+  low = top_v.copy()
+  low[:, 2] = -base
+  verts.append(low)
+  k = len(border)
+  for m in range(k):
+    t0, t1, l0, l1 = border[m], border[(m + 1) % k], n + m, n + (m + 1) % k
+    faces.append(np.array([[t0, l0, l1], [t0, l1, t1]]))
+  return np.concatenate(verts), np.concatenate(faces).astype(np.int64)
+
+
 def _mesh(model: mujoco.MjModel, mesh_id: int) -> tuple[np.ndarray, np.ndarray]:
   va, nv = model.mesh_vertadr[mesh_id], model.mesh_vertnum[mesh_id]
   fa, nf = model.mesh_faceadr[mesh_id], model.mesh_facenum[mesh_id]
@@ -131,6 +174,10 @@ def static_scene_triangles(
       v, f = _capsule(size, segments)
     elif t == mujoco.mjtGeom.mjGEOM_MESH:
       v, f = _mesh(model, int(model.geom_dataid[g]))
+    elif t == mujoco.mjtGeom.mjGEOM_HFIELD:
+      v, f = _hfield(model, int(model.geom_dataid[g]))
+    elif t == mujoco.mjtGeom.mjGEOM_PLANE and data.geom_xmat[g].reshape(3, 3)[2, 2] < 0.99:
+      v, f = _plane(size)
     else:
       name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, g) or f"geom {g}"
       skipped.setdefault(mujoco.mjtGeom(t).name, []).append(name)
@@ -141,7 +188,7 @@ def static_scene_triangles(
     all_g.append(np.full(len(f), g, dtype=np.int32))
     nv += len(v)
   for kind, names in skipped.items():
-    if kind != "mjGEOM_PLANE":
+    if kind != "mjGEOM_PLANE":  # a floor
       warnings.warn(f"lidar: {len(names)} static {kind} geoms are not ray-cast (unsupported type): {names[:5]}", stacklevel=2)
   if not all_v:
     return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int32), np.zeros(0, dtype=np.int32)

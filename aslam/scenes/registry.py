@@ -3,6 +3,11 @@
 Scene conventions (docs/scenes.md): static obstacles are geoms of the world body (or of
 bodies welded to it); geom group 0 is what the lidar sees; contype 1 / conaffinity 2 is
 what the robot touches; box sites whose names start with ``spawn`` are spawn regions.
+
+Any MJCF that MuJoCo compiles is accepted when it is static (no joints outside the robot):
+the ground (planes facing up, and geoms whose top is at most ``GROUND_TOP`` above z = 0) is
+made contact-free when the scene is composed, whatever contype / conaffinity it was written
+with, so the robot's wheels resting on a floor never count as touching an obstacle.
 """
 
 from __future__ import annotations
@@ -17,6 +22,8 @@ __all__ = ["BUILTIN_SCENES", "SceneError", "RobotIndex", "assets_dir", "resolve_
 
 BUILTIN_SCENES = ("env1", "env2", "env3", "warehouse")
 ROBOT_PREFIX = "robot/"
+GROUND_TOP = 0.01
+"""Geoms whose top is at most this high (m) are ground: no contacts with the robot (its wheels rest at z = 0)."""
 
 
 class SceneError(ValueError):
@@ -106,7 +113,48 @@ def compose_scene(
     model = spec.compile()
   except Exception as e:
     raise SceneError(f"scene {path} does not compile with the robot: {e}") from None
-  return model, robot_index(model)
+  index = robot_index(model)
+  _check_static(model, index.body_id, path)
+  ground_geoms(model, index.body_id, neutralize=True)
+  return model, index
+
+
+def _check_static(model: mujoco.MjModel, robot_body: int, path: Path) -> None:
+  """SceneError naming the first scene body that can move (aslam simulates only the robot)."""
+  for b in range(1, model.nbody):
+    if b == robot_body or model.body_rootid[b] == model.body_rootid[robot_body]:
+      continue
+    if model.body_weldid[b] != 0 or model.body_mocapid[b] >= 0:
+      name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, b) or f"body {b}"
+      raise SceneError(
+        f"scene {path}: body '{name}' can move (it has a joint or is a mocap body); aslam's scenes are static: "
+        "remove its joints (or freejoint) so that it is welded to the world"
+      )
+
+
+def ground_geoms(model: mujoco.MjModel, robot_body: int, neutralize: bool = False) -> list[int]:
+  """The scene's ground geoms: planes whose normal points up (within 8 deg) at z <= GROUND_TOP and geoms
+  whose world bounding box tops out at or below GROUND_TOP. With ``neutralize`` their contype and
+  conaffinity are set to 0 in ``model`` (a floor written with MuJoCo's defaults would otherwise
+  touch the robot's wheels on every step). Returns their ids."""
+  data = mujoco.MjData(model)
+  mujoco.mj_kinematics(model, data)
+  out = []
+  for g in range(model.ngeom):
+    if model.geom_bodyid[g] == robot_body:
+      continue
+    xmat = data.geom_xmat[g].reshape(3, 3)
+    if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_PLANE:
+      ground = xmat[2, 2] > 0.99 and data.geom_xpos[g, 2] <= GROUND_TOP
+    else:
+      top = data.geom_xpos[g, 2] + np.abs(xmat[2]) @ model.geom_aabb[g, 3:] + (xmat[2] @ model.geom_aabb[g, :3])
+      ground = top <= GROUND_TOP
+    if ground:
+      out.append(g)
+      if neutralize:
+        model.geom_contype[g] = 0
+        model.geom_conaffinity[g] = 0
+  return out
 
 
 def robot_index(model: mujoco.MjModel) -> RobotIndex:
@@ -136,6 +184,26 @@ def robot_index(model: mujoco.MjModel) -> RobotIndex:
     collision_geoms=col,
     lidar_pos=tuple(float(v) for v in model.site_pos[site]),
   )
+
+
+def obstacle_extent(model: mujoco.MjModel, robot_body: int = -1) -> np.ndarray | None:
+  """[x_min, y_min, x_max, y_max] of the world-axis-aligned bounding box of the scene's static
+  geoms, the robot's (``robot_body``), planes and the ground (``ground_geoms``) left out; None
+  when there is nothing or it has no area."""
+  data = mujoco.MjData(model)
+  mujoco.mj_kinematics(model, data)
+  ground = set(ground_geoms(model, robot_body))
+  lo, hi = np.full(2, np.inf), np.full(2, -np.inf)
+  for g in range(model.ngeom):
+    if model.geom_bodyid[g] == robot_body or g in ground or model.geom_type[g] == mujoco.mjtGeom.mjGEOM_PLANE:
+      continue
+    rot = data.geom_xmat[g].reshape(3, 3)
+    c = data.geom_xpos[g] + rot @ model.geom_aabb[g, :3]
+    h = np.abs(rot) @ model.geom_aabb[g, 3:]
+    lo, hi = np.minimum(lo, (c - h)[:2]), np.maximum(hi, (c + h)[:2])
+  if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))) or np.any(hi - lo <= 0):
+    return None
+  return np.array([lo[0], lo[1], hi[0], hi[1]])
 
 
 def spawn_regions(model: mujoco.MjModel) -> np.ndarray:

@@ -16,29 +16,42 @@ import warnings
 import mujoco
 import numpy as np
 
-from aslam.scenes.registry import RobotIndex, spawn_regions
+from aslam.scenes.registry import RobotIndex, obstacle_extent, spawn_regions
 
 __all__ = ["SpawnError", "spawn_candidates"]
 
 
 class SpawnError(RuntimeError):
-  """No collision-free spawn pose could be found."""
+  """No collision-free spawn pose could be found (a problem of the scene: the CLI reports it as a user error)."""
+
+  user_error = True
 
 
 def _scene_bounds(model: mujoco.MjModel, robot: RobotIndex) -> np.ndarray:
-  """Fallback region: the x-y extent of the static obstacles."""
-  data = mujoco.MjData(model)
-  mujoco.mj_kinematics(model, data)
-  lo, hi = np.full(2, np.inf), np.full(2, -np.inf)
-  for g in range(model.ngeom):
-    if model.geom_bodyid[g] == robot.body_id or model.geom_type[g] == mujoco.mjtGeom.mjGEOM_PLANE:
-      continue
-    r = model.geom_rbound[g]
-    lo = np.minimum(lo, data.geom_xpos[g, :2] - r)
-    hi = np.maximum(hi, data.geom_xpos[g, :2] + r)
-  if not np.all(np.isfinite(lo)):
-    raise SpawnError("scene has no spawn sites and no obstacles to bound a spawn region")
-  return np.array([[lo[0], lo[1], hi[0], hi[1]]])
+  """Fallback spawn region of a scene without spawn sites: the bounding box of its static
+  obstacles (``obstacle_extent``: the ground left out), i.e. the space the walls enclose, or the
+  space around the obstacles of an open scene. Candidates inside obstacles are rejected by the
+  collision test."""
+  ext = obstacle_extent(model, robot.body_id)
+  if ext is None:
+    raise SpawnError("scene has no spawn sites and no obstacles that bound an area: add box sites named 'spawn*' where robots may start")
+  return ext[None, :]
+
+
+def _check_regions_in_scene(model: mujoco.MjModel, robot: RobotIndex, regions: np.ndarray) -> None:
+  """SpawnError for a spawn region that lies entirely outside the obstacles' extent (a site in
+  the wrong frame or units would spawn robots far from the scene)."""
+  try:
+    ((x0, y0, x1, y1),) = _scene_bounds(model, robot)
+  except SpawnError:
+    return  # nothing to compare with: an empty scene with spawn sites is allowed
+  pad = 1.0
+  for i, (a, b, c, d) in enumerate(regions):
+    if c < x0 - pad or a > x1 + pad or d < y0 - pad or b > y1 + pad:
+      raise SpawnError(
+        f"spawn region {i} [{a:.3g}, {b:.3g}, {c:.3g}, {d:.3g}] lies outside the scene's obstacles "
+        f"[{x0:.3g}, {y0:.3g}, {x1:.3g}, {y1:.3g}] (x_min, y_min, x_max, y_max, m): move the 'spawn*' site into the scene"
+      )
 
 
 def _world_aabb(model: mujoco.MjModel, data: mujoco.MjData, geoms: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -81,6 +94,8 @@ def spawn_candidates(
   if len(regions) == 0:
     warnings.warn("scene has no 'spawn*' box sites: spawning anywhere within the obstacles' extent", stacklevel=2)
     regions = _scene_bounds(model, robot)
+  else:
+    _check_regions_in_scene(model, robot, regions)
   area = np.prod(regions[:, 2:] - regions[:, :2], axis=1)
   if np.any(area <= 0):
     raise SpawnError(f"spawn regions must have positive area, got {regions.tolist()}")
@@ -107,7 +122,11 @@ def spawn_candidates(
   qx, qy, qt = robot.qpos_adr
   while n < count:
     if tries >= max_tries * count:
-      raise SpawnError(f"found only {n} of {count} spawn poses with {margin} m clearance after {tries} draws")
+      raise SpawnError(
+        f"found only {n} of {count} spawn poses with {margin} m clearance after {tries} draws in the spawn regions "
+        f"{np.round(regions, 3).tolist()}: they lie inside obstacles or the robot touches something everywhere there; "
+        "put 'spawn*' box sites over free floor, or lower --spawn-margin"
+      )
     k = rng.choice(len(regions), p=area / area.sum())
     r = regions[k]
     pose = (rng.uniform(r[0], r[2]), rng.uniform(r[1], r[3]), rng.uniform(-np.pi, np.pi))

@@ -302,3 +302,10 @@ def test_train_cli_on_procedural_layouts_with_curriculum(tmp_path):
   assert (tmp_path / "p" / "model_2.pt").is_file()
   cfg = json.loads((tmp_path / "p" / "config.json").read_text())
   assert cfg["env"]["sim"]["scene"] == "procedural:train:4" and cfg["env"]["curriculum"]["enabled"] is True
+
+
+def test_world_segments_outline_the_worlds_layout(simple_file):
+  sim = _simple_sim(simple_file)
+  segs = sim.layouts.world_segments(1)  # 'things': 8 x 5 arena, a box, a column, a triangle
+  assert segs.shape[1] == 4 and len(segs) == 4 * 4 + 4 + 3 + 32
+  assert np.isclose(np.abs(segs[:, [0, 2]]).max(), 4.0) and np.isclose(np.abs(segs[:, [1, 3]]).max(), 2.5)

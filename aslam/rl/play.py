@@ -281,7 +281,8 @@ def play(
     extent = (x0, x0 + grid.shape[1] * res, y0, y0 + grid.shape[0] * res)
     plot_rollout(out, gt_a, est_a, logodds=grid, extent=extent, title=title, collided=collided)
   else:
-    segs = obstacle_segments(env.sim.mjm, env.sim.robot.body_id)
+    lay = env.sim.layouts  # per-world layouts: the walls of world 0's layout
+    segs = lay.world_segments(0) if lay is not None else obstacle_segments(env.sim.mjm, env.sim.robot.body_id)
     plot_rollout(out, gt_a, est_a, segments=segs, title=title + "\n(no SLAM map from this backend: scene obstacles drawn)", collided=collided)
   if video is not None and writer is not None:
     summary["video"] = str(video)

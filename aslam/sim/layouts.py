@@ -560,6 +560,15 @@ class WorldLayouts:
     """The layout each world shows now (host read)."""
     return [self.bank.layouts[i] for i in self.layout.cpu().tolist()]
 
+  def world_segments(self, world: int) -> np.ndarray:
+    """(S, 4) outline segments [x0, y0, x1, y1] (world frame) of the layout world ``world`` shows now
+    (circles as 32-gons), for figures."""
+    L = self.bank.layouts[int(self.layout[world])]
+    polys, circ = _obstacles_2d(L, L.arena[0] / 2, L.arena[1] / 2)
+    a = np.linspace(0, 2 * np.pi, 33)
+    polys = polys + [np.stack([x + r * np.cos(a[:-1]), y + r * np.sin(a[:-1])], 1) for x, y, r in circ]
+    return np.concatenate([np.concatenate([p, np.roll(p, -1, axis=0)], axis=1) for p in polys])
+
 
 BATCHED_FIELDS = ("geom_size", "geom_aabb", "geom_rbound")
 """Model fields given a leading nworld dimension for per-world layouts."""

@@ -292,3 +292,13 @@ def test_sigterm_and_sigkill_during_export_leave_the_previous_export(tmp_path: P
   assert [p for p in out.iterdir() if p.name.startswith(".policy")], "expected a stale temporary after SIGKILL"
   export("env1_uncertainty", out_dir=out, onnx=False)
   assert not [p for p in out.iterdir() if p.name.startswith(".")]
+
+
+def test_implausible_architecture_in_a_checkpoint_is_refused(tmp_path: Path):
+  from aslam.rl.export import load_policy
+
+  data = load_checkpoint(shipped_policies()["env1_uncertainty"])
+  data["infos"]["config"]["policy"]["rnn_hidden_dim"] = 1 << 30  # would allocate ~10^19 bytes
+  torch.save(data, tmp_path / "huge.pt")
+  with pytest.raises(CheckpointError, match="huge.pt: its stored architecture is implausible"):
+    load_policy(tmp_path / "huge.pt")

@@ -34,6 +34,10 @@ from aslam.rl.runner import find_checkpoint
 __all__ = ["ExportedActor", "load_policy", "export"]
 
 
+MAX_LAYER_SIZE = 1 << 16
+"""Largest layer width or observation size ``load_policy`` builds from a checkpoint's configuration."""
+
+
 class ExportedActor(nn.Module):
   """Normalizer + GRU + MLP + action mapping of an rsl-rl ``RNNModel`` actor (see the module docstring)."""
 
@@ -79,6 +83,10 @@ def load_policy(checkpoint: str | Path, device: str | torch.device = "cpu") -> t
     dims = {str(k): int(d) for k, d in infos["obs_dims"].items()}
   except (TypeError, ValueError, KeyError, AttributeError) as e:
     raise CheckpointError(f"{path}: its stored configuration does not fit this aslam ({type(e).__name__}: {e})") from None
+  # the architecture comes from the (untrusted) file: bound it before anything is allocated
+  sizes = [cfg.policy.rnn_hidden_dim, cfg.policy.rnn_num_layers, *cfg.policy.hidden_dims, *dims.values()]
+  if not all(isinstance(x, int) and 1 <= x <= MAX_LAYER_SIZE for x in sizes) or len(cfg.policy.hidden_dims) > 16:
+    raise CheckpointError(f"{path}: its stored architecture is implausible (layer sizes {sizes}; at most {MAX_LAYER_SIZE} each, 16 MLP layers)")
   obs = TensorDict({k: torch.zeros(1, d, device=device) for k, d in dims.items()}, batch_size=[1], device=device)
   tcfg = rsl_rl_cfg(cfg, privileged="privileged" in dims)
   actor_class, actor_cfg = resolve_class(tcfg["actor"])

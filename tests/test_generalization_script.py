@@ -24,7 +24,9 @@ def test_generalization_script_tiny(tmp_path):
   for name in ("run_env1.tgz", "run_procgen.tgz", "eval.tgz", "generalization.log", "generalization_report.md"):
     assert (out / name).is_file(), name
   with tarfile.open(out / "eval.tgz") as t:
-    assert any(n.endswith("gen_procedural_test_2/metrics.json") for n in t.getnames())
+    names = t.getnames()
+    for a in ("procgen", "env1", "frontier"):
+      assert any(n.endswith(f"gen_procedural_test_2_{a}/metrics.json") for n in names), (a, names)
   text = (out / "generalization_report.md").read_text()
   assert "procedural policy" in text and "env1-only policy" in text and "frontier" in text and "procedural:test:2" in text
   # a second call finds both trained and the evaluation done: nothing is redone

@@ -7,8 +7,9 @@
 #      .resume/<run>.tgz carried in from an earlier call; each run is bounded by --time-limit-min
 #      (the time left, split between the runs still to train) and a timeout as a safety net;
 #   2. when both are trained (or EVAL_FORCE=1): `aslam eval` of both policies and the frontier
-#      explorer on each scene of SCENES (env2 env3 warehouse procedural:test), one scene per eval,
-#      each skipped when done earlier and bounded by the time left;
+#      explorer on each scene of SCENES (procedural:test env2 env3 warehouse), one agent and scene
+#      per eval (the same seed gives every agent the same starts), each skipped when done earlier
+#      and bounded by the time left (EVAL_STEPS, default 3000, shortens the runs);
 #   3. copy out: $OUT/run_<run>.tgz (newest checkpoint, config, events, log) for the next call,
 #      $OUT/eval.tgz (every finished evaluation), $OUT/generalization_report.md (tools/generalization_report.py),
 #      $OUT/generalization.log.
@@ -87,19 +88,21 @@ for r in env1 procgen; do
 done
 
 # --- 2. evaluation on held-out scenes -----------------------------------------------------------
-eval_scene() {  # $1 scene, $2 seconds, agents...
-  local s=$1 l=$2 name; shift 2; name="gen_$(echo "$s" | tr ':' '_')"
+eval_one() {  # $1 scene, $2 agent label, $3 agent spec, $4 seconds: one agent on one scene (same seed -> same starts)
+  local s=$1 a=$2 spec=$3 l=$4 name; name="gen_$(echo "$s" | tr ':' '_')_$a"
   [ -f "$EVALS/$name/metrics.json" ] && { log "eval $name: done earlier"; return 0; }
-  log "eval $name: agents $*, up to $EVAL_STEPS steps"
-  timeout -k 10 "$l" $PY -m aslam eval --agent "$@" --scenes "$s" --runs "$EVAL_RUNS" --steps "$EVAL_STEPS" \
+  log "eval $name: $spec, up to $EVAL_STEPS steps"
+  timeout -k 10 "$l" $PY -m aslam eval --agent "$spec" --scenes "$s" --runs "$EVAL_RUNS" --steps "$EVAL_STEPS" \
     --name "$name" --out-root "$EVALS" $DEVICE >"$EVALS/$name.log" 2>&1 || log "eval $name: stopped (status $?)"
-  grep -v "^Module " "$EVALS/$name.log" | grep -E "^(ppo|frontier|random|model|env1|procgen)" | tee -a "$LOG"
+  grep -v "^Module " "$EVALS/$name.log" | grep -E "^(ppo|frontier|random)" | tee -a "$LOG"
 }
 if [ "$all_trained" = "1" ] || [ "${EVAL_FORCE:-0}" = "1" ]; then
-  agents=""; for r in env1 procgen; do c=$(newest "$RUNS/$r"); [ -n "$c" ] && agents="$agents $c"; done
   for s in $SCENES; do
-    l=$(left); [ "$l" -lt "$MIN_EVAL_S" ] && { log "eval $s: not started, ${l}s left"; continue; }
-    eval_scene "$s" "$l" $agents frontier
+    for a in procgen env1 frontier; do
+      if [ "$a" = "frontier" ]; then spec=frontier; else spec=$(newest "$RUNS/$a"); [ -n "$spec" ] || continue; fi
+      l=$(left); [ "$l" -lt "$MIN_EVAL_S" ] && { log "eval $s $a: not started, ${l}s left"; continue; }
+      eval_one "$s" "$a" "$spec" "$l"
+    done
   done
 else
   log "evaluation waits until both runs are trained (EVAL_FORCE=1 evaluates what there is)"

@@ -143,3 +143,17 @@ def test_byo_scene_runs_eval_train_and_play(byo: Path, tmp_path: Path, monkeypat
   assert (tmp_path / "runs" / "byo" / "model_1.pt").is_file()
   main(["play", "--checkpoint", "runs/byo", "--steps", "10", "--device", "cpu"])
   assert (tmp_path / "runs" / "byo" / "play_model_1_byo.png").is_file()
+
+
+def test_scene_size_limits_are_options(byo: Path):
+  from aslam.scenes.registry import SceneLimits
+
+  with pytest.raises(SceneError, match=r"geoms, more than max_geoms=5 .*--env.sim.limits.max-geoms"):
+    compose_scene(byo, limits=SceneLimits(max_geoms=5))
+  with pytest.raises(SceneError, match="mesh triangles, more than max_mesh_faces=4"):
+    compose_scene(byo, limits=SceneLimits(max_mesh_faces=4))
+  with pytest.raises(SceneError, match="m of obstacle extent, more than max_extent=5"):
+    compose_scene(byo, limits=SceneLimits(max_extent=5.0))
+  with pytest.raises(SystemExit) as e:
+    main(["train", "--scene", str(byo), "--device", "cpu", "--env.sim.limits.max-geoms", "5", "--log-root", str(byo.parent / "runs")])
+  assert e.value.code == 2 and not (byo.parent / "runs").exists()

@@ -18,7 +18,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-__all__ = ["BUILTIN_SCENES", "SceneError", "RobotIndex", "assets_dir", "resolve_scene", "compose_scene"]
+__all__ = ["BUILTIN_SCENES", "SceneError", "SceneLimits", "RobotIndex", "assets_dir", "resolve_scene", "compose_scene"]
 
 BUILTIN_SCENES = ("env1", "env2", "env3", "warehouse")
 ROBOT_PREFIX = "robot/"
@@ -28,6 +28,19 @@ GROUND_TOP = 0.01
 
 class SceneError(ValueError):
   """An unknown scene name, a missing file, or a scene that does not compile."""
+
+
+@dataclass(frozen=True)
+class SceneLimits:
+  """Size limits of an MJCF scene (a scene is untrusted input: these bound the work of the
+  spawn sampler, the lidar's scene mesh and the raster). Options ``--env.sim.limits.*``."""
+
+  max_geoms: int = 100_000
+  """Most geoms of the scene."""
+  max_mesh_faces: int = 5_000_000
+  """Most mesh triangles over the scene."""
+  max_extent: float = 1000.0
+  """Largest width or depth (m) of the obstacles' bounding box."""
 
 
 def assets_dir() -> Path:
@@ -91,12 +104,14 @@ def compose_scene(
   solver_iterations: int = 20,
   ls_iterations: int = 10,
   robot: str | Path | None = None,
+  limits: SceneLimits | None = None,
 ) -> tuple[mujoco.MjModel, RobotIndex]:
   """Loads a scene, attaches the robot at the origin and compiles the model.
 
   The robot is attached under the prefix ``robot/``. Physics options set here: the
   timestep, the implicitfast integrator (the servos' damping is integrated implicitly),
-  solver iteration caps and contacts only between the robot and obstacles.
+  solver iteration caps and contacts only between the robot and obstacles. The scene must be
+  static and within ``limits`` (default ``SceneLimits()``); its ground is made contact-free.
   """
   path = resolve_scene(scene)
   spec = _load_spec(path, "scene file")
@@ -116,7 +131,25 @@ def compose_scene(
   index = robot_index(model)
   _check_static(model, index.body_id, path)
   ground_geoms(model, index.body_id, neutralize=True)
+  _check_size(model, index.body_id, path, limits or SceneLimits())
   return model, index
+
+
+def _check_size(model: mujoco.MjModel, robot_body: int, path: Path, limits: SceneLimits) -> None:
+  """SceneError when the scene exceeds ``limits`` (naming the count and the option)."""
+  n_geom = int(sum(model.geom_bodyid != robot_body))
+  faces = int(sum(int(model.mesh_facenum[model.geom_dataid[g]]) for g in range(model.ngeom) if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH))
+  checks = [("max_geoms", n_geom, "geoms"), ("max_mesh_faces", faces, "mesh triangles")]
+  ext = obstacle_extent(model, robot_body)
+  if ext is not None:
+    checks.append(("max_extent", float(max(ext[2] - ext[0], ext[3] - ext[1])), "m of obstacle extent"))
+  for name, count, what in checks:
+    limit = getattr(limits, name)
+    if count > limit:
+      raise SceneError(
+        f"scene {path}: {count:,.6g} {what}, more than {name}={limit:,} (a size limit against hostile or runaway scenes; "
+        f"raise it with --env.sim.limits.{name.replace('_', '-')})"
+      )
 
 
 def _check_static(model: mujoco.MjModel, robot_body: int, path: Path) -> None:

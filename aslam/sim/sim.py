@@ -20,7 +20,7 @@ import tyro
 import warp as wp
 
 from aslam.lidar import Lidar, LidarConfig, LidarGeometry
-from aslam.scenes.registry import compose_scene
+from aslam.scenes.registry import SceneLimits, compose_scene
 from aslam.sim import kernels as K
 from aslam.sim import layouts as L
 from aslam.sim.layouts import LayoutPoolConfig, is_procedural
@@ -83,6 +83,8 @@ class SimConfig:
   """The layout bank of a 'procedural' scene (ignored for other scenes)."""
   randomize: RandomizationConfig = field(default_factory=RandomizationConfig)
   """Per-world domain randomization drawn at each reset (aslam.sim.randomize); all off by default."""
+  limits: SceneLimits = field(default_factory=SceneLimits)
+  """Size limits of an MJCF scene (geoms, mesh triangles, extent; docs/security.md)."""
 
 
 class BatchSim(GraphRunner):
@@ -119,7 +121,7 @@ class BatchSim(GraphRunner):
       bank, pool = self._pool_scene(physics)
       batch_sizes = {f: n for f in L.BATCHED_FIELDS}
     else:
-      self.mjm, self.robot = compose_scene(cfg.scene, **physics)
+      self.mjm, self.robot = compose_scene(cfg.scene, **physics, limits=cfg.limits)
       self.spawn_poses_np = spawn_candidates(self.mjm, self.robot, cfg.spawn_candidates, cfg.spawn_margin, seed=cfg.seed)
     with wp.ScopedDevice(self.device):
       self.m = mjw.put_model(self.mjm, batch_sizes=batch_sizes)

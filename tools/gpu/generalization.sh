@@ -30,13 +30,14 @@ if [ "${TINY:-0}" = "1" ]; then            # a CPU smoke test of the whole scrip
   BANK="--env.sim.layouts.count 4 --env.sim.layouts.spawn-per-layout 8"; RAMP=2
   SCENES=${SCENES_TINY:-"procedural:test:2 env2"}; MIN_TRAIN_S=5; MIN_EVAL_S=5
 else
-  NUM_ENVS=${NUM_ENVS:-4096}; STEPS=${STEPS:-128}; TARGET_STEPS=${TARGET_STEPS:-100000000}; MB=${MB:-4}; EPOCHS=${EPOCHS:-4}
+  NUM_ENVS=${NUM_ENVS:-4096}; STEPS=${STEPS:-128}; TARGET_STEPS=${TARGET_STEPS:-50000000}; MB=${MB:-4}; EPOCHS=${EPOCHS:-4}
   EVAL_STEPS=${EVAL_STEPS:-3000}; EVAL_RUNS=${EVAL_RUNS:-100}; DEVICE=""; SAVE=${SAVE:-20}; EXTRA_TRAIN=""
-  BANK="--env.sim.layouts.count ${BANK_LAYOUTS:-512}"; RAMP=${RAMP:-120}
+  BANK="--env.sim.layouts.count ${BANK_LAYOUTS:-512}"; RAMP=${RAMP:-0}
   MIN_TRAIN_S=${MIN_TRAIN_S:-150}; MIN_EVAL_S=${MIN_EVAL_S:-90}
 fi
 PER_IT=$((NUM_ENVS * STEPS))
 TARGET_IT=$(( (TARGET_STEPS + PER_IT - 1) / PER_IT ))
+[ "$RAMP" = "0" ] && RAMP=$(( TARGET_IT * 3 / 5 > 0 ? TARGET_IT * 3 / 5 : 1 ))   # curriculum: the whole bank after 60 % of the iterations
 LOG="$OUT/generalization.log"
 log() { echo "[generalization.sh +$(( $(date +%s) - T0 ))s] $*" | tee -a "$LOG"; }
 left() { echo $(( BUDGET - RESERVE - ($(date +%s) - T0) )); }

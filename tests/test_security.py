@@ -302,3 +302,19 @@ def test_implausible_architecture_in_a_checkpoint_is_refused(tmp_path: Path):
   torch.save(data, tmp_path / "huge.pt")
   with pytest.raises(CheckpointError, match="huge.pt: its stored architecture is implausible"):
     load_policy(tmp_path / "huge.pt")
+
+
+def test_clean_stale_tmp_removes_only_dead_writers(tmp_path: Path):
+  import subprocess
+  import sys
+
+  from aslam.safety import clean_stale_tmp
+
+  dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True).stdout.strip()
+  (tmp_path / f".model_3.pt.tmp{dead}").write_text("half")
+  (tmp_path / f".policy.onnx.tmp{os.getpid()}").write_text("being written by this process")
+  (tmp_path / ".hidden_but_mine").write_text("keep")
+  (tmp_path / "model_2.pt").write_text("keep")
+  removed = clean_stale_tmp(tmp_path)
+  assert [p.name for p in removed] == [f".model_3.pt.tmp{dead}"]
+  assert sorted(p.name for p in tmp_path.iterdir()) == sorted([f".policy.onnx.tmp{os.getpid()}", ".hidden_but_mine", "model_2.pt"])

@@ -125,9 +125,10 @@ def finetune(cfg: Annotated[FinetuneConfig, tyro.conf.arg(name="")]) -> Path:
   run_dir = Path(cfg.run.log_root) / name
   if run_dir.exists() and any(run_dir.glob("model_*.pt")):
     raise FileExistsError(f"run folder {run_dir} already holds checkpoints: pick another --run-name")
-  from aslam.safety import check_writable
+  from aslam.safety import check_writable, clean_stale_tmp
 
   check_writable(run_dir, "run folder")
+  clean_stale_tmp(run_dir)  # temporaries of a run killed with SIGKILL while writing a checkpoint
   env, runner, tcfg = build_finetune(cfg, ckpt, run_dir)
   try:
     import aslam

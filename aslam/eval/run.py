@@ -32,7 +32,7 @@ from aslam.env import ActiveSlamEnv, EnvConfig
 from aslam.env.config import CurriculumConfig
 from aslam.eval.raster import FreeSpaceRaster, RasterConfig, scene_raster
 from aslam.metrics import SeenCells, ate_rmse, lagged_correlation, summarize, visited_cells
-from aslam.safety import atomic_path, atomic_write_text, check_writable, require, require_int
+from aslam.safety import atomic_path, atomic_write_text, check_writable, clean_stale_tmp, require, require_int
 from aslam.scenes.registry import BUILTIN_SCENES, SceneError, resolve_scene
 from aslam.sim.layouts import LayoutPoolConfig, is_procedural, parse_procedural
 from aslam.sim.randomize import RandomizationConfig
@@ -562,6 +562,7 @@ def eval(
     "Cells are 0.10 m cells of the ground-truth trajectory. Each cell: mean ± sd (best) over runs.",
   ]
   out.mkdir(parents=True, exist_ok=True)  # only now: an evaluation that fails leaves no empty folder
+  clean_stale_tmp(out)  # temporaries of an evaluation killed with SIGKILL while writing
   write_table(out / "table.md", results, header)
   write_csv(out / "metrics.csv", results, seed)
   write_json(out / "metrics.json", results, meta)

@@ -79,7 +79,7 @@ def _write_json(path: Path, data: dict) -> None:
 
 def train(cfg: Annotated[TrainConfig, tyro.conf.arg(name="")]) -> Path | None:
   """Train an Active-SLAM policy (PPO + GRU, rsl-rl). Returns the run folder (None with --bench)."""
-  from aslam.safety import check_writable, require_int
+  from aslam.safety import check_writable, clean_stale_tmp, require_int
 
   require_int("--bench", cfg.bench, minimum=0)
   ckpt = find_checkpoint(cfg.resume, cfg.run.log_root) if cfg.resume else None  # fails before anything is written
@@ -96,6 +96,7 @@ def train(cfg: Annotated[TrainConfig, tyro.conf.arg(name="")]) -> Path | None:
     if run_dir.exists() and any(run_dir.glob("model_*.pt")):
       raise FileExistsError(f"run folder {run_dir} already holds checkpoints: pick another --run-name or --resume {run_dir}")
   check_writable(run_dir, "run folder")
+  clean_stale_tmp(run_dir)  # temporaries of a run killed with SIGKILL while writing a checkpoint
   main_rank = int(os.environ.get("RANK", "0")) == 0 or not cfg.distributed
   env, runner = build(cfg, log_dir=run_dir if main_rank else None)
   import aslam

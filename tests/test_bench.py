@@ -121,3 +121,14 @@ def test_slam_accuracy_drives_the_env_with_the_wander_agent(monkeypatch):
   assert r["steps"] == 40 and 0 <= r["envs"] <= 2 and 0 <= r["best_lag"] <= 50
   if r["envs"]:
     assert 0.0 <= r["ate_rmse_m"] < 0.5 and 0.0 <= r["mean_u"] <= 1.0
+
+
+@pytest.mark.slow
+def test_scaling_stops_cleanly_after_a_failing_size():
+  """A size whose process fails (here: no such scene) ends the sweep with a reason; larger sizes are not tried."""
+  from aslam.perf.scaling import bench_scaling, format_scaling
+
+  res = bench_scaling((2, 4), scene="no-such-scene", device="cpu", steps_per_env=2, reps=1, timeout_s=120)
+  assert res["stopped"] and res["stopped"].startswith("N=2")
+  assert [r["n"] for r in res["rows"]] == [2] and res["rows"][0]["error"]
+  assert "stopped: N=2" in format_scaling(res)

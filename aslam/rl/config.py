@@ -83,8 +83,9 @@ class FastConfig:
   as two replayed CUDA graphs writing the rollout storage at a device-side step index (no
   per-step Python tensor bookkeeping); eager on the CPU."""
   graph_env: bool = False
-  """Exact. ``env.step`` (sim + SLAM + U / reward + resets + observation) captured as one CUDA graph
-  (``aslam.env.graph.GraphedEnvStep``); the sim's overflow check runs between replays."""
+  """Exact. ``env.step`` as the sim's own graph plus one captured CUDA graph of everything after it
+  (SLAM, U / reward, resets, observation; ``aslam.env.graph.GraphedEnvStep``); the sim's overflow
+  check runs between replays."""
   sync_free_update: bool = False
   """Exact. The PPO update without a host sync per mini-batch: trajectories are padded and unpadded
   by index (one sync per update for the trajectory counts instead of boolean masks per

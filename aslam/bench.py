@@ -131,7 +131,6 @@ SLAM_VARIANTS = {
     "mode": "anchor",
     "match_covariance": "gradient",
     "odom_sd": (0.0015, 0.03, 0.0015, 0.03),
-    "match_inflation": 4.0,
     "map_var_scale": 5.0,
   },
 }

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import torch
 
-__all__ = ["UncertaintyConfig", "d_optimality", "log_d_optimality", "u_fixed", "EpisodeNormalizer", "UncertaintySignal"]
+__all__ = ["GRADIENT_CALIBRATION", "UncertaintyConfig", "d_optimality", "log_d_optimality", "u_fixed", "EpisodeNormalizer", "UncertaintySignal"]
 
 _TINY = 1e-30
 
@@ -40,6 +40,14 @@ class UncertaintyConfig:
   """D-optimality mapped to U = 1 (sd 0.4 m, 0.4 m, 0.6 rad gives 0.26): 15 steps of odometry only."""
   decay: float = 0.01
   """Episode mode: fraction of (hi - lo) by which the running maximum decays per step."""
+
+
+GRADIENT_CALIBRATION = UncertaintyConfig(d_min=1e-4, d_max=0.03)
+"""The fixed normalization for the Warp SLAM's gradient match covariance (``SlamConfig(match_covariance=
+"gradient")`` with odometry sd 0.0015 + 0.03 |inc|, the bench variant 'gradient covariance'; docs/slam.md):
+on env1-3 its D-optimality has median 3.3e-4 (U 0.21), 95th percentile 7.2e-4 (U 0.35) and reaches the
+anchor prior's 0.032 (U 1) after 15 steps without scans. The default (d_min 0.005, d_max 0.3) is the
+calibration of the release's covariance and clips the gradient model's U to 0."""
 
 
 def log_d_optimality(cov: torch.Tensor) -> torch.Tensor:

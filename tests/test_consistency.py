@@ -147,7 +147,11 @@ def test_nees_on_env1_rollout():
   rec = C.record("env1", "wander", n=2, steps=200, device="cpu")
   m_spread = C.metrics(rec.truth, rec.est, rec.cov, rec.alive)
   est, cov = C.replay(rec, GRADIENT)
-  m = C.metrics(rec.truth, est, cov, rec.alive)
+  m = C.metrics(rec.truth, est, cov, rec.alive, C.default_u(GRADIENT))
+  # its U calibration (GRADIENT_CALIBRATION) spreads U like the default's does for 'spread'; the
+  # default calibration would clip it to 0
+  assert 0.05 < m["mean_u_fixed"] < 0.5, m
+  assert C.metrics(rec.truth, est, cov, rec.alive)["mean_u_fixed"] < 0.05
   assert 0.5 <= m["nees_median"] <= 6.0, m
   assert m_spread["nees_median"] < 0.2, m_spread
   assert m["ate_m"] < 0.1

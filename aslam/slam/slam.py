@@ -98,7 +98,7 @@ class SlamConfig:
   'gradient covariance')."""
   match_sd: float = 0.05
   """'gradient': sd (m) of one endpoint's point-to-wall residual."""
-  match_inflation: float = 10.0
+  match_inflation: float = 20.0
   """'gradient': variance factor on the match for the correlation of matches against the SLAM's own
   map (every match of the window sees the same map)."""
   gradient_min: float = 0.1

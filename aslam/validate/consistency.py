@@ -50,6 +50,7 @@ __all__ = [
   "episode_u",
   "tangent_error",
   "consistency_table",
+  "default_u",
 ]
 
 DRIVERS = ("wander", "frontier", "policy", "random")
@@ -412,7 +413,8 @@ def consistency_table(
 ) -> dict:
   """Every (scene, driver) recording scored for every SLAM variant (replayed), plus the corridor.
 
-  The recording is driven with the first variant as the live SLAM (policies: their own SLAM).
+  The recording is driven with the first variant as the live SLAM (policies: their own SLAM). The
+  fixed U is ``ucfg``, default per variant ``default_u``.
   Returns {"rows": [...], "corridor": {...}}, and prints a markdown table.
   """
   from aslam.sim import default_device
@@ -430,7 +432,7 @@ def consistency_table(
           est, cov = rec.est, rec.cov
         else:
           est, cov = replay(rec, variants[name], device=device)
-        m = metrics(rec.truth, est, cov, rec.alive, ucfg)
+        m = metrics(rec.truth, est, cov, rec.alive, ucfg or default_u(variants[name]))
         rows.append({"scene": str(scene), "driver": driver, "variant": name, **m})
         log(_row_line(rows[-1]))
   out = {"rows": rows}
@@ -438,6 +440,14 @@ def consistency_table(
     out["corridor"] = corridor(variants, device=device)
   log(format_table(out))
   return out
+
+
+def default_u(cfg: SlamConfig) -> UncertaintyConfig:
+  """The fixed U normalization calibrated for a SLAM configuration: ``GRADIENT_CALIBRATION`` for the
+  gradient match covariance, else ``UncertaintyConfig()`` (calibrated on the release's covariance)."""
+  from aslam.uncertainty import GRADIENT_CALIBRATION
+
+  return GRADIENT_CALIBRATION if cfg.match_covariance == "gradient" else UncertaintyConfig()
 
 
 def _row_line(r: dict) -> str:

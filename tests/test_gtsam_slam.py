@@ -18,7 +18,8 @@ import numpy as np
 import pytest
 import torch
 
-from aslam.gtsam_backend import se2, synthetic
+from aslam import se2
+from aslam.gtsam_backend import synthetic
 from aslam.gtsam_backend.config import GtsamSlamConfig
 from aslam.gtsam_backend.graph import EnvGraph, key
 from aslam.gtsam_backend.icp import IcpConfig, icp, scan_to_points

@@ -34,6 +34,7 @@ from aslam.env.config import EnvConfig, action_to_command, obs_dim
 from aslam.env.spawn import clearance, lidar_positions, obstacle_segments
 from aslam.env.visited import VisitedCells
 from aslam.reward import REWARD_TERMS, cell_increment, compute_reward
+from aslam.se2 import wrap
 from aslam.sim import BatchSim, SpawnError
 from aslam.slam import SlamBackend, WarpSlam
 from aslam.slam.toy import GroundTruthNoiseSlam
@@ -92,10 +93,6 @@ def layout_slam_grid(slam_cfg, half_extent: tuple[float, float], margin: float =
   w = int(math.ceil(2 * (half_extent[0] + margin) / res))
   h = int(math.ceil(2 * (half_extent[1] + margin) / res))
   return dataclasses.replace(slam_cfg, grid_size=(h, w), grid_origin=(-0.5 * w * res, -0.5 * h * res))
-
-
-def _wrap(a: torch.Tensor) -> torch.Tensor:
-  return torch.remainder(a + math.pi, 2.0 * math.pi) - math.pi
 
 
 class ActiveSlamEnv(VecEnv):
@@ -252,7 +249,7 @@ class ActiveSlamEnv(VecEnv):
     self._ep_err2 += err2
     self._ep_contact |= contact
     self._accumulate(done, collided, timeout)
-    yaw_err = _wrap(self.true_pose[:, 2] - self.est_pose[:, 2]).abs()
+    yaw_err = wrap(self.true_pose[:, 2] - self.est_pose[:, 2]).abs()
     s = torch.stack([u.mean(), u.std(unbiased=False), u.min(), u.max(), err2.sqrt().mean(), yaw_err.mean()])
     log = {"U/mean": s[0], "U/std": s[1], "U/min": s[2], "U/max": s[3], "SLAM/pos_err": s[4], "SLAM/yaw_err": s[5]}
 
@@ -358,7 +355,7 @@ class ActiveSlamEnv(VecEnv):
       d = true[:, :2] - est[:, :2]
       # error expressed in the estimate's frame: R(-theta_est) (p_true - p_est)
       ex, ey = c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]
-      eyaw = _wrap(true[:, 2] - est[:, 2])
+      eyaw = wrap(true[:, 2] - est[:, 2])
       progress = self.episode_length_buf.float() / float(self.max_episode_length)
       groups["privileged"] = torch.stack([ex, ey, eyaw, self.u, progress], dim=-1)
     return TensorDict(groups, batch_size=[self.num_envs], device=self.device)

@@ -2,7 +2,7 @@
 
 Modules: ``icp`` (2D point-to-line ICP), ``graph`` (one env's iSAM2 pose graph), ``worker``
 (the worker-process side), ``slam`` (``GtsamSlam``, the SlamBackend), ``config``,
-``se2`` (numpy Pose2 helpers), ``synthetic`` (a CPU ray-cast world for tests and benchmarks),
+``synthetic`` (a CPU ray-cast world for tests and benchmarks),
 ``bench`` (cost per step against trajectory length). See docs/gtsam_slam.md.
 
 The torch-facing names are imported lazily, so worker processes (which import

@@ -19,7 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from aslam.gtsam_backend import se2, synthetic
+from aslam import se2
+from aslam.gtsam_backend import synthetic
 from aslam.gtsam_backend.config import GtsamSlamConfig
 from aslam.gtsam_backend.graph import EnvGraph
 from aslam.gtsam_backend.slam import LIDAR_MOUNT, default_beam_angles

@@ -38,7 +38,7 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
-from aslam.gtsam_backend import se2
+from aslam import se2
 from aslam.gtsam_backend.config import GtsamSlamConfig
 from aslam.gtsam_backend.icp import IcpResult, LineModel, icp, scan_to_points
 

@@ -44,7 +44,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
-from aslam.gtsam_backend import se2
+from aslam import se2
 
 __all__ = ["IcpConfig", "IcpResult", "LineModel", "scan_to_points", "icp"]
 

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from aslam.gtsam_backend import se2
+from aslam import se2
 from aslam.scenes.maze import MazeLayout, RoughWalls, load_layouts, rough_bumps
 
 __all__ = [

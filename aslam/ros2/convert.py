@@ -36,6 +36,7 @@ import numpy as np
 
 from aslam.lidar import LidarConfig
 from aslam.ros2 import msgs as M
+from aslam.se2 import between, compose, inverse, wrap  # noqa: F401 (between, wrap: part of this module's API)
 
 __all__ = [
   "MalformedMessage",
@@ -61,33 +62,10 @@ class MalformedMessage(ValueError):
     self.reason = reason
 
 
-def wrap(a: float) -> float:
-  """Angle in [-pi, pi)."""
-  return (a + math.pi) % (2.0 * math.pi) - math.pi
-
-
-def compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-  """SE(2) pose a * b of (x, y, theta)."""
-  c, s = math.cos(a[2]), math.sin(a[2])
-  return np.array([a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1], wrap(a[2] + b[2])])
-
-
-def between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-  """a^-1 * b: the body-frame increment from a to b (gtsam Pose2.between)."""
-  c, s = math.cos(a[2]), math.sin(a[2])
-  dx, dy = b[0] - a[0], b[1] - a[1]
-  return np.array([c * dx + s * dy, -s * dx + c * dy, wrap(b[2] - a[2])])
-
-
-def _inverse(a: np.ndarray) -> np.ndarray:
-  c, s = math.cos(a[2]), math.sin(a[2])
-  return np.array([-(c * a[0] + s * a[1]), s * a[0] - c * a[1], wrap(-a[2])])
-
-
 def map_to_odom(map_base: np.ndarray, odom_base: np.ndarray) -> np.ndarray:
   """The map->odom transform that places the base at ``map_base`` given its odometry pose
   ``odom_base``: T_map_odom = T_map_base * T_odom_base^-1."""
-  return compose(map_base, _inverse(odom_base))
+  return compose(map_base, inverse(odom_base))
 
 
 @dataclass(frozen=True)

@@ -3,7 +3,7 @@ Gauss-Newton kernels and a readable statement of the maths.
 
 A window is the dict of ``WarpSlam.export_window``. The Hessian is assembled densely
 (3n x 3n) from each factor's residual r and Jacobians J (gtsam conventions, see
-``aslam.slam.se2``): H = sum J' W J, g = sum J' W r; a Gauss-Newton step solves
+``aslam.slam.se2``; the SE(2) maths is ``aslam.se2``'s): H = sum J' W J, g = sum J' W r; a Gauss-Newton step solves
 (H + damping I) delta = -g and retracts x_i <- x_i Exp(delta_i).
 """
 
@@ -11,56 +11,24 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["wrap", "compose", "between", "expmap", "logmap", "right_jacobian", "adjoint", "hessian", "gn_step", "newest_covariance", "random_window"]
+from aslam.se2 import adjoint, between, compose, inverse, right_jacobian, wrap
+from aslam.se2 import exp as expmap
+from aslam.se2 import log as logmap
 
-
-def wrap(a):
-  return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
-
-
-def compose(a, b):
-  c, s = np.cos(a[2]), np.sin(a[2])
-  return np.array([a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1], wrap(a[2] + b[2])])
-
-
-def inverse(a):
-  c, s = np.cos(a[2]), np.sin(a[2])
-  return np.array([-c * a[0] - s * a[1], s * a[0] - c * a[1], wrap(-a[2])])
-
-
-def between(a, b):
-  return compose(inverse(a), b)
-
-
-def expmap(xi):
-  t = xi[2]
-  if abs(t) < 1e-9:
-    return np.array([xi[0] - 0.5 * t * xi[1], xi[1] + 0.5 * t * xi[0], t])
-  v = np.array([[np.sin(t), -(1 - np.cos(t))], [1 - np.cos(t), np.sin(t)]]) / t
-  return np.array([*(v @ xi[:2]), wrap(t)])
-
-
-def logmap(p):
-  t = float(wrap(p[2]))
-  if abs(t) < 1e-9:
-    return np.array([p[0] + 0.5 * t * p[1], p[1] - 0.5 * t * p[0], t])
-  v = np.array([[np.sin(t), -(1 - np.cos(t))], [1 - np.cos(t), np.sin(t)]]) / t
-  return np.array([*np.linalg.solve(v, p[:2]), t])
-
-
-def right_jacobian(xi):
-  r1, r2, t = xi
-  if abs(t) < 1e-6:
-    return np.array([[1, 0.5 * t, -0.5 * r2], [-0.5 * t, 1, 0.5 * r1], [0, 0, 1]])
-  s, c = np.sin(t), np.cos(t)
-  return np.array(
-    [[s / t, (1 - c) / t, (t * r1 - r2 + r2 * c - r1 * s) / t**2], [(c - 1) / t, s / t, (r1 + t * r2 - r1 * c - r2 * s) / t**2], [0, 0, 1]]
-  )
-
-
-def adjoint(p):
-  c, s = np.cos(p[2]), np.sin(p[2])
-  return np.array([[c, -s, p[1]], [s, c, -p[0]], [0, 0, 1]])
+__all__ = [
+  "wrap",
+  "compose",
+  "between",
+  "inverse",
+  "expmap",
+  "logmap",
+  "right_jacobian",
+  "adjoint",
+  "hessian",
+  "gn_step",
+  "newest_covariance",
+  "random_window",
+]
 
 
 def hessian(window: dict, poses: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, float]:

@@ -20,12 +20,13 @@ V(w) = [[sin w / w, -(1 - cos w) / w], [(1 - cos w) / w, sin w / w]] (V -> I as 
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import torch
+
+from aslam.se2 import wrap
 
 if TYPE_CHECKING:
   from aslam.sim import BatchSim
@@ -55,16 +56,12 @@ def se2_exp(xi: torch.Tensor) -> torch.Tensor:
   return torch.stack([a * vx - b * vy, b * vx + a * vy, w], dim=-1)
 
 
-def _wrap(a: torch.Tensor) -> torch.Tensor:
-  return torch.remainder(a + math.pi, 2.0 * math.pi) - math.pi
-
-
 def se2_compose(p: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
   """p * q for (..., 3) poses: translation p_t + R(p_theta) q_t, angle wrapped to [-pi, pi)."""
   c, s = torch.cos(p[..., 2]), torch.sin(p[..., 2])
   x = p[..., 0] + c * q[..., 0] - s * q[..., 1]
   y = p[..., 1] + s * q[..., 0] + c * q[..., 1]
-  return torch.stack([x, y, _wrap(p[..., 2] + q[..., 2])], dim=-1)
+  return torch.stack([x, y, wrap(p[..., 2] + q[..., 2])], dim=-1)
 
 
 def growing_cov(sd: tuple[float, float, float], growth: float) -> Callable[[torch.Tensor], torch.Tensor]:

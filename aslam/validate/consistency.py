@@ -4,10 +4,10 @@ Protocol (docs/validation.md, "Covariance consistency"; pinned so numbers compar
 
 - **Recording.** ``record(scene, driver)`` drives N robots of ``ActiveSlamEnv`` (the evaluation's
   environment: ``aslam.eval.run.eval_env_config``, SLAM grid covering the scene, no auto-reset, a run
-  ends at its first physical contact) for T steps with one driver: ``wander`` (``aslam.bench.wander``),
-  ``frontier`` (``aslam.eval.agents.FrontierAgent``, on the SLAM's own map and pose), ``policy``
+  ends at its first physical contact) for T steps with one driver: ``wander`` (``aslam.agents.WanderAgent``),
+  ``frontier`` (``aslam.agents.FrontierAgent``, on the SLAM's own map and pose), ``policy``
   (a checkpoint, default the shipped ``env1_uncertainty``, deterministic, in its own training
-  configuration: its SLAM and U) or ``random`` (``RandomAgent``). It stores the ground truth, the
+  configuration: its SLAM and U) or ``random`` (``RandomAgent``), stepped by ``aslam.agents.drive``. It stores the ground truth, the
   scans and odometry the SLAM saw, and which steps each run was still alive.
 - **Replay.** ``replay(rec, slam_cfg)`` feeds the same scans and odometry to a fresh ``WarpSlam``
   with any configuration (open loop: the drive does not react to the replayed SLAM), so SLAM
@@ -129,40 +129,12 @@ class Recording:
       )
 
 
-class _WanderAgent:
-  name = "wander"
-
-  def __init__(self):
-    self._k = 0
-
-  def base_env_config(self):
-    from aslam.env.config import EnvConfig
-
-    return EnvConfig()
-
-  def reset(self, env) -> None:
-    self._k = 0
-
-  def act(self, env) -> torch.Tensor:
-    from aslam.bench import wander
-
-    v, w = wander(env.sim.ranges, self._k)
-    self._k += 1
-    return torch.stack([v, w], dim=-1)
-
-
 def _agent(driver: str, device: str, seed: int, policy: str):
-  from aslam.eval.agents import FrontierAgent, PolicyAgent, RandomAgent
+  from aslam.agents import make_agent
 
-  if driver == "wander":
-    return _WanderAgent()
-  if driver == "frontier":
-    return FrontierAgent()
-  if driver == "random":
-    return RandomAgent(seed=seed)
-  if driver == "policy":
-    return PolicyAgent(policy, device=device)
-  raise ValueError(f"unknown driver {driver!r}: use one of {', '.join(DRIVERS)}")
+  if driver not in DRIVERS:
+    raise ValueError(f"unknown driver {driver!r}: use one of {', '.join(DRIVERS)}")
+  return make_agent(policy if driver == "policy" else driver, device=device, seed=seed)
 
 
 def record(
@@ -182,10 +154,11 @@ def record(
   ``slam_cfg``: the live SLAM (default: the driver's own: the checkpoint's for a policy, else
   ``SlamConfig()``), its grid replaced by one covering the scene. ``starts`` (n, 3) fixes the spawn poses.
   """
+  from aslam.agents import drive
   from aslam.env.env import ActiveSlamEnv
   from aslam.eval.raster import scene_raster
-  from aslam.eval.run import EvalOptions, _commands_to_actions, eval_env_config, spawn_starts
-  from aslam.sim import default_device
+  from aslam.eval.run import EvalOptions, eval_env_config, spawn_starts
+  from aslam.warp_util import default_device
 
   device = device or default_device()
   agent = _agent(driver, device, seed, policy)
@@ -207,19 +180,18 @@ def record(
   ranges = torch.zeros(steps, n, nb, device=dev)
   odom = torch.zeros(steps, n, 3, device=dev)
   alive = torch.zeros(steps + 1, n, dtype=torch.bool, device=dev)
-  truth[0], est[0], cov[0], alive[0] = sim.pose, env.est_pose, env.slam.cov, True
-  active = torch.ones(n, dtype=torch.bool, device=dev)
-  agent.reset(env)
-  for t in range(1, steps + 1):
-    cmd = agent.act(env).to(dev, torch.float32) * active[:, None]
-    env.step(_commands_to_actions(cmd, cfg.action))
-    truth[t], est[t], cov[t] = env.true_pose, env.est_pose, env.slam.cov
+  truth[0], est[0], alive[0] = sim.pose, env.est_pose, True  # cov[0] stays 0: the metrics start at t = 1
+
+  def on_step(t: int, active: torch.Tensor) -> None:
+    truth[t], est[t], cov[t] = env.true_pose, env.est_pose, env.est_cov
     ranges[t - 1], odom[t - 1] = sim.ranges, sim.odom
     alive[t] = active
-    active = active & ~(sim.collided > 0)
     if log is not None and t % 200 == 0:
-      log(f"  record {Path(str(scene)).stem}/{driver}: step {t}/{steps}, {int(active.sum())}/{n} running")
+      log(f"  record {Path(str(scene)).stem}/{driver}: step {t}/{steps}, {int((active & ~env.terminated).sum())}/{n} running")
+
+  drive(env, agent, steps, on_step, check_every=0)
   c = lambda x: x.cpu().numpy()
+  geo = sim.lidar_geometry
   return Recording(
     str(scene),
     driver,
@@ -230,10 +202,10 @@ def record(
     c(odom),
     c(alive),
     cfg.warp_slam,
-    np.asarray(sim.lidar.angles_np, dtype=np.float32),
-    tuple(float(v) for v in sim.robot.lidar_pos),
-    float(sim.cfg.lidar.min_range),
-    float(sim.cfg.lidar.max_range),
+    np.asarray(geo.beam_angles, dtype=np.float32),
+    geo.mount,
+    geo.min_range,
+    geo.max_range,
   )
 
 
@@ -368,7 +340,7 @@ def corridor(
   starts = np.stack([np.full(n, -12.0), rng.uniform(-0.2, 0.2, n), rng.uniform(-0.05, 0.05, n)], axis=1)
   sim.reset(torch.arange(n), torch.as_tensor(starts, dtype=torch.float32))
   grid = {"grid_size": (40, 340), "grid_origin": (-17.0, -2.0)}
-  slams = {k: WarpSlam(dataclasses.replace(c, **grid), n, sim.lidar.angles_np, sim.robot.lidar_pos, device=device) for k, c in slam_cfgs.items()}
+  slams = {k: WarpSlam.from_sim(dataclasses.replace(c, **grid), sim) for k, c in slam_cfgs.items()}
   for s in slams.values():
     s.reset(torch.arange(n), sim.pose.clone())
   steps = int(math.ceil(travel / (speed * 0.1)))
@@ -417,7 +389,7 @@ def consistency_table(
   fixed U is ``ucfg``, default per variant ``default_u``.
   Returns {"rows": [...], "corridor": {...}}, and prints a markdown table.
   """
-  from aslam.sim import default_device
+  from aslam.warp_util import default_device
 
   device = device or default_device()
   variants = variants or {"default": SlamConfig()}

@@ -45,6 +45,8 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
+from aslam.se2 import wrap
+
 __all__ = [
   "key",
   "pose2",
@@ -76,10 +78,6 @@ def pose2(v: np.ndarray) -> gtsam.Pose2:
 
 def vec(p: gtsam.Pose2) -> np.ndarray:
   return np.array([p.x(), p.y(), p.theta()])
-
-
-def _wrap(a: float) -> float:
-  return (a + np.pi) % (2.0 * np.pi) - np.pi
 
 
 def gaussian(cov: np.ndarray) -> gtsam.noiseModel.Gaussian:
@@ -123,7 +121,7 @@ def _xyt_prior(k: int, z: np.ndarray, cov: np.ndarray) -> gtsam.CustomFactor:
     x = values.atVector(this.keys()[0])
     if jac is not None:
       jac[0] = np.eye(3)
-    return np.array([x[0] - z[0], x[1] - z[1], _wrap(x[2] - z[2])])
+    return np.array([x[0] - z[0], x[1] - z[1], wrap(x[2] - z[2])])
 
   return gtsam.CustomFactor(gaussian(cov), [k], error)
 
@@ -151,7 +149,7 @@ def _xyt_between(k0: int, k1: int, u: np.ndarray, cov: np.ndarray) -> gtsam.Cust
       j1[2, 2] = 1.0
       jac[0], jac[1] = j0, j1
     et = rt @ dt - u[:2]
-    return np.array([et[0], et[1], _wrap(b[2] - a[2] - u[2])])
+    return np.array([et[0], et[1], wrap(b[2] - a[2] - u[2])])
 
   return gtsam.CustomFactor(gaussian(cov), [k0, k1], error)
 

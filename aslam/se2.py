@@ -1,5 +1,7 @@
-"""Small numpy SE(2) helpers in gtsam's Pose2 conventions (used in the hot loops, where a
-round trip through gtsam objects would cost more than the maths).
+"""The numpy SE(2) helpers, in gtsam's Pose2 conventions (the gtsam backend's hot loops, where a
+round trip through gtsam objects would cost more than the maths; the float64 references of the
+Warp SLAM; dead reckoning in validation). ``wrap`` also takes torch tensors (``%`` is
+``torch.remainder`` there). numpy only: the gtsam worker processes import it without torch.
 
 A pose is an array (x, y, theta): the robot frame's origin and heading in the parent frame,
 i.e. the transform p_parent = R(theta) p_body + t.
@@ -23,11 +25,11 @@ import math
 
 import numpy as np
 
-__all__ = ["wrap", "compose", "between", "inverse", "exp", "log", "adjoint", "propagate", "transform_points"]
+__all__ = ["wrap", "compose", "between", "inverse", "exp", "log", "right_jacobian", "adjoint", "propagate", "transform_points"]
 
 
-def wrap(a: float | np.ndarray) -> float | np.ndarray:
-  """Wraps angles to [-pi, pi)."""
+def wrap(a):
+  """Wraps angles (a float, numpy array or torch tensor) to [-pi, pi)."""
   return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
@@ -65,10 +67,21 @@ def exp(xi: np.ndarray) -> np.ndarray:
 
 
 def log(a: np.ndarray) -> np.ndarray:
-  """Pose2 Logmap (inverse of ``exp`` for |theta| < pi)."""
-  w = float(a[2])
+  """Pose2 Logmap (inverse of ``exp``; theta wrapped first)."""
+  w = float(wrap(float(a[2])))
   v = np.linalg.solve(_v_matrix(w), np.asarray(a[:2], dtype=np.float64))
   return np.array([v[0], v[1], w])
+
+
+def right_jacobian(xi: np.ndarray) -> np.ndarray:
+  """Jr(xi) of Exp (gtsam ``Pose2.ExpmapDerivative``): Exp(xi + d) = Exp(xi) Exp(Jr(xi) d) to first order."""
+  r1, r2, t = (float(v) for v in xi)
+  if abs(t) < 1e-6:
+    return np.array([[1, 0.5 * t, -0.5 * r2], [-0.5 * t, 1, 0.5 * r1], [0, 0, 1]])
+  s, c = math.sin(t), math.cos(t)
+  return np.array(
+    [[s / t, (1 - c) / t, (t * r1 - r2 + r2 * c - r1 * s) / t**2], [(c - 1) / t, s / t, (r1 + t * r2 - r1 * c - r2 * s) / t**2], [0, 0, 1]]
+  )
 
 
 def adjoint(a: np.ndarray) -> np.ndarray:

@@ -5,6 +5,7 @@ on one card (``python -m aslam.perf.e2e``): ``aslam.rl.train.benchmark_throughpu
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import sys
 import time
@@ -66,6 +67,7 @@ def run(
     finally:
       set_tf32(prev[0])
       torch.backends.cudnn.allow_tf32 = prev[1]
+      gc.collect()  # the variant's env, runner and graphs
       if torch.cuda.is_available():
         torch.cuda.empty_cache()
         torch.cuda.reset_peak_memory_stats()

@@ -14,6 +14,7 @@ env's sizes, episodes ending at ``done_rate`` per step. Each variant (``LEARNER_
 from __future__ import annotations
 
 import dataclasses
+import gc
 import statistics
 import time
 from typing import Any
@@ -172,6 +173,7 @@ def bench_learner(
         set_tf32(prev[0])
         torch.backends.cudnn.allow_tf32 = prev[1]
         runner = None
+        gc.collect()
         if dev.type == "cuda":
           torch.cuda.empty_cache()
           torch.cuda.reset_peak_memory_stats(dev)

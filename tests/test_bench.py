@@ -10,6 +10,7 @@ import pytest
 from aslam.bench import SLAM_VARIANTS, bench
 
 
+@pytest.mark.slow
 def test_slam_bench_reports_each_stage_and_variant(tmp_path: Path, capsys):
   out = tmp_path / "b.json"
   bench(what="slam", sizes=(2,), device="cpu", reps=1, slam_variants=("anchor", "anchor, nearest coarse"), out=out)
@@ -106,6 +107,7 @@ def test_floor_costs_follow_the_config():
   assert m["ratio"] == pytest.approx(1.9 / m["floor_ms"]) and m["bound"] == "memory"
 
 
+@pytest.mark.slow
 def test_slam_accuracy_drives_the_env_with_the_wander_agent(monkeypatch):
   """bench.slam_accuracy goes through ActiveSlamEnv + aslam.agents.drive (one rollout path)."""
   import aslam.agents as A

@@ -312,6 +312,7 @@ def test_slow_backend_times_out_falls_back_and_is_rebuilt(caplog):
 # --- GtsamSlam: end-to-end fine-tune, worker death, worker timeout --------------------------------------------
 
 
+@pytest.mark.slow
 def test_finetune_with_gtsam_end_to_end_writes_checkpoint(tmp_path):
   from aslam.cli import main
   from aslam.rl.config import PPOConfig, train_config
@@ -394,6 +395,7 @@ def _check_fallback(env, shard: int, max_step_s: float, kind: str, caplog) -> No
   assert any(f"shard {shard}" in r.message and "use U_old" in r.message for r in caplog.records)
 
 
+@pytest.mark.slow
 def test_gtsam_worker_death_falls_back_and_restarts(gtsam_env, caplog):
   env = gtsam_env
   _step_until(env, lambda: bool(env.uncertainty.valid.all()))
@@ -403,6 +405,7 @@ def test_gtsam_worker_death_falls_back_and_restarts(gtsam_env, caplog):
   _recover_and_release(env, 0, pid)
 
 
+@pytest.mark.slow
 def test_gtsam_worker_timeout_falls_back_and_restarts(gtsam_env, caplog):
   env = gtsam_env
   _step_until(env, lambda: bool(env.uncertainty.valid.all()))

@@ -93,6 +93,7 @@ def test_shipped_policy_keeps_its_slam():
   assert s.match_covariance == "spread"
 
 
+@pytest.mark.slow
 def test_corridor_gradient_covariance_leaves_the_along_direction_to_odometry():
   """Straight corridor (30 m, ends beyond the lidar's range): with the gradient covariance the match
   is flagged degenerate along the corridor and the estimate follows odometry there (legacy: it lags

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 from PIL import Image
 
@@ -17,6 +18,7 @@ def _busy_png(path) -> None:
   assert img.std() > 20, "the figure looks empty"
 
 
+@pytest.mark.slow
 def test_demo_policy_sees_the_envs_observation_and_writes_the_comparison(tmp_path, monkeypatch, capsys):
   """Every observation the demo's policy consumes equals the env's observation of the same state
   (ranges, yaw, U as ActiveSlamEnv makes them): fails if the demo builds its own."""

@@ -33,6 +33,7 @@ SCRIPT = textwrap.dedent(
 ).replace("__KEYS__", repr(list(NO_MULTICAST)))
 
 
+@pytest.mark.slow
 def test_two_cpu_ranks_agree_on_parameters(tmp_path):
   script = tmp_path / "ddp.py"
   script.write_text(SCRIPT)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 
+import pytest
 import torch
 
 from aslam.env import ActiveSlamEnv, EnvConfig
@@ -42,6 +43,7 @@ def _tensors(env: ActiveSlamEnv) -> dict[str, torch.Tensor]:
   return out
 
 
+@pytest.mark.slow
 def test_graphed_step_equals_eager_through_resets():
   a, b = _env(), _env()
   g = GraphedEnvStep(b)

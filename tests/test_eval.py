@@ -202,6 +202,7 @@ class _Spin:
     return torch.tensor([[0.0, 1.0]]).expand(env.num_envs, 2)
 
 
+@pytest.mark.slow
 def test_sim_rotation_in_a_room_sees_everything(tmp_path):
   # the whole pipeline with the simulated (noisy, quantized) lidar: a full turn in a 2 x 2 m room
   res = evaluate_scene(_Spin(), str(room(tmp_path)), EvalOptions(runs=1, steps=70, device="cpu", curve_every=10))
@@ -271,6 +272,7 @@ def test_random_agent_in_the_action_box():
   assert cmds[..., 0].std() > 0.08 and cmds[..., 1].std() > 0.4  # spread over the box, not constant
 
 
+@pytest.mark.slow
 def test_frontier_explores_env2():
   # measured bound (docs/evaluation.md): both worlds pass 80 % of env2 within 700 steps; explored % never
   # decreases, so this also bounds 3000 steps
@@ -314,6 +316,7 @@ def _png_has_content(path: Path) -> None:
   assert (np.abs(img - 1.0).sum(-1) > 0.3).mean() > 0.01, f"{path} has almost no drawn pixels"
 
 
+@pytest.mark.slow
 def test_cli_writes_table_metrics_and_figures(tmp_path, monkeypatch, capsys):
   from aslam.cli import main
   from aslam.eval import run as R

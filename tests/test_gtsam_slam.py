@@ -148,6 +148,7 @@ def test_odometry_only_covariance_matches_batch_chain():
     np.testing.assert_allclose(cov, expected, rtol=1e-8, atol=1e-14)
 
 
+@pytest.mark.slow
 def test_isam2_marginal_equals_batch_marginals(runs):
   """iSAM2's marginal of the newest pose (and of older ones) equals gtsam.Marginals on the
   same graph (with its loop closures) at the same linearization point, within 1e-8."""
@@ -229,6 +230,7 @@ def _inputs(ro: synthetic.SyntheticRun, t: int, n: int, dtype=torch.float32) -> 
   return s, u
 
 
+@pytest.mark.slow
 def test_protocol_conformance_and_partial_reset(lap):
   n = 4
   ref = GtsamSlam(n, ANGLES, LIDAR_MOUNT, GtsamSlamConfig(num_workers=0))
@@ -277,6 +279,7 @@ def test_protocol_conformance_and_partial_reset(lap):
 # --- faults ----------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_crashed_worker_raises_clear_error_then_restarts(lap):
   n = 4
   with GtsamSlam(n, cfg=GtsamSlamConfig(num_workers=2, step_timeout_s=30.0)) as slam:
@@ -305,6 +308,7 @@ def test_crashed_worker_raises_clear_error_then_restarts(lap):
     assert torch.isfinite(c).all()
 
 
+@pytest.mark.slow
 def test_worker_timeout_then_recovery(lap):
   n = 2
   with GtsamSlam(n, cfg=GtsamSlamConfig(num_workers=2)) as slam:

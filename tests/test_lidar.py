@@ -229,6 +229,7 @@ def test_lidar_config_validation(room, device):
       BatchSim(SimConfig(scene=str(room), num_envs=1, device=device, lidar=bad, spawn_candidates=8))
 
 
+@pytest.mark.slow
 def test_backend_parity_env1(device):
   """MJWarp's own ``rays`` gives the same true distances as the shared-BVH mesh backend (1e-4 m)."""
   mesh = BatchSim(SimConfig(scene="env1", num_envs=NW, device=device, seed=5))

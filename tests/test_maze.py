@@ -253,6 +253,7 @@ def test_committed_scene_geometry(raw, name):
 # --- rough walls ------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_env1_rough_walls(raw):
   """Env1's bumps: 0.1 x 0.1, on obstacle edges, in free space, no overlaps, ~35 % of eligible segments."""
   rw = raw["env1"]["rough_walls"]
@@ -528,6 +529,7 @@ def test_large_rough_arena_is_fast_and_bounded(tmp_path):
     load_layouts(tmp_path / "big.json", LayoutLimits(max_arena=10.0))
 
 
+@pytest.mark.slow
 def test_maze2mjcf_cli_errors_are_one_line(tmp_path):
   """A bad layout or an unwritable --out-dir: status 2, one line naming the problem, nothing written."""
   (tmp_path / "bad.json").write_text(json.dumps(_scene(spawn_regions=[[100.0, 100.0, 101.0, 101.0]])))

@@ -101,6 +101,7 @@ def test_layout_bounds_and_connected_free_space(seed):
   assert sizes.max() >= 0.97 * sizes.sum(), (layout_kind(seed + 100), sorted(sizes)[-5:])
 
 
+@pytest.mark.slow
 def test_corridor_widths_follow_difficulty():
   cfg = ProceduralConfig(kinds=("maze",))
   for d, lo, hi in ((0.0, 2.0, 2.5), (1.0, 0.8, 0.95)):

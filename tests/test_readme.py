@@ -38,6 +38,7 @@ def _name(argv: list[str]) -> str:
   raise AssertionError(f"README lists an unknown command: aslam {' '.join(argv)}")
 
 
+@pytest.mark.slow
 def test_readme_snippet_is_short_and_runs():
   (code,) = [b for b in _blocks("python") if "from aslam import" in b]
   lines = [ln for ln in code.splitlines() if ln.strip()]

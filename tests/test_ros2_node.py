@@ -278,6 +278,7 @@ def _domain() -> int:
   return 100 + os.getpid() % 100
 
 
+@pytest.mark.slow
 def test_stale_scans_give_a_zero_twist_within_half_a_second(policy):
   """Scan and odometry at 10 Hz over DDS (loopback), the node running at 10 Hz; the scans stop:
   the first zero Twist follows within 0.5 s."""

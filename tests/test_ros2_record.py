@@ -36,6 +36,7 @@ def env():
   return ActiveSlamEnv(EnvConfig(sim=SimConfig(scene="env2", num_envs=2, device="cpu", seed=3), auto_reset=False))
 
 
+@pytest.mark.slow
 def test_bags_read_back_with_expected_counts_and_contents(env, tmp_path):
   env.reset()
   rec = EnvRecorder(tmp_path, env, "t", map_every=5)
@@ -88,6 +89,7 @@ def test_an_existing_bag_is_never_overwritten(env, tmp_path):
     EnvRecorder(tmp_path, env, "x")
 
 
+@pytest.mark.slow
 def test_eval_record_writes_one_bag_per_run(tmp_path):
   from aslam.agents import RandomAgent
   from aslam.eval.run import EvalOptions, evaluate_scene
@@ -103,6 +105,7 @@ def test_eval_record_writes_one_bag_per_run(tmp_path):
     np.testing.assert_allclose([gt.pose.pose.position.x, gt.pose.pose.position.y], res.gt[n, i, :2], atol=1e-5)
 
 
+@pytest.mark.slow
 def test_play_record_writes_the_rollout(tmp_path):
   from aslam.rl.play import play
 

@@ -131,6 +131,7 @@ MOTION_W = np.array([0.0, 0.0, 0.0, 0.0, 0.5, 0.5, -0.5, 0.5])
 # --- motion -----------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_motion_matches_unicycle(sim):
   """0.2 m/s straight and (0.2, +-0.5) arcs for 5 s: within 2 cm and 0.02 rad of the exact unicycle at every step."""
   sim.reset(torch.arange(8), t32(MOTION_POSES))
@@ -183,6 +184,7 @@ def test_wheel_speed_limit(sim):
 # --- odometry and IMU ---------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_odometry_composes_to_pose(sim):
   """Composing odom_gt over 40 steps of random commands reproduces the pose; noisy odom follows its sd model."""
   rng = np.random.default_rng(7)
@@ -214,6 +216,7 @@ def test_odometry_composes_to_pose(sim):
 # --- walls --------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("substeps", [5, 2])
 def test_wall_collision_never_passes_through(room, device, substeps):
   """Driving into walls and a corner: the footprint's penetration stays under 2 cm at every step,
@@ -272,6 +275,7 @@ def outputs(sim: BatchSim) -> dict[str, np.ndarray]:
   return out
 
 
+@pytest.mark.slow
 def test_same_seed_same_run_and_partial_reset(twins):
   """Same seed -> bit-identical; resetting worlds 1, 2 of one twin leaves worlds 0, 3 bit-identical to the other."""
   a, b, c = twins
@@ -410,6 +414,7 @@ def poly_clearance(p: np.ndarray, q: np.ndarray) -> np.ndarray:
 @pytest.mark.parametrize(
   "scene", [pytest.param(s, marks=pytest.mark.skipif(not scene_available(s), reason=f"{s}.xml not built yet")) for s in SPAWN_SCENES]
 )
+@pytest.mark.slow
 def test_spawn_poses_never_in_collision(scene, device):
   """1000 spawn samples: MJWarp finds no contact at any, every beam hits at a positive distance,
   and (maze scenes) the footprint keeps the spawn margin from every obstacle in 2D."""

@@ -112,6 +112,7 @@ def env1_run():
   return np.array(err), np.array(odo_err), np.array(coll)
 
 
+@pytest.mark.slow
 def test_tracking_error_bounded_on_env1(env1_run):
   """ATE RMSE <= 0.10 m over 600 steps (measured 0.02-0.09 m per env), and clearly better than
   dead reckoning on the same odometry."""
@@ -123,6 +124,7 @@ def test_tracking_error_bounded_on_env1(env1_run):
   assert ate < 0.5 * np.sqrt(np.mean(odo_err**2))
 
 
+@pytest.mark.slow
 def test_covariance_grows_without_scans_and_shrinks_when_they_return():
   n = 1
   sim = BatchSim(SimConfig(scene="env1", num_envs=n, device="cpu", seed=2, spawn_margin=0.3))
@@ -162,6 +164,7 @@ def _corridor_scene(tmp_path):
   return path
 
 
+@pytest.mark.slow
 def test_corridor_variance_is_larger_along_the_corridor(tmp_path):
   """A 30 m featureless corridor (ends beyond the lidar's 10 m): the newest pose is less certain
   along the corridor (x) than across it (y) (measured 1.5x; the estimate also lags the robot along
@@ -178,6 +181,7 @@ def test_corridor_variance_is_larger_along_the_corridor(tmp_path):
   assert c[0, 0] > 1.25 * c[1, 1], c
 
 
+@pytest.mark.slow
 def test_per_env_isolation_and_degenerate_scans():
   """Resetting env 1 and feeding degenerate scans to envs 2-4 leaves env 0 bit-identical to a
   twin; degenerate scans give finite poses, covariances and U, and are counted."""

@@ -11,6 +11,7 @@ import pytest
 from aslam.cli import main
 
 
+@pytest.mark.slow
 def test_soak_clean_run_writes_report(tmp_path: Path, capsys):
   out = tmp_path / "soak.json"
   main(["soak", "--num-envs", "2", "--steps", "60", "--check-every", "20", "--device", "cpu", "--slam", "toy", "--out", str(out)])
@@ -23,6 +24,7 @@ def test_soak_clean_run_writes_report(tmp_path: Path, capsys):
   assert "soak passed" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_soak_reports_nan_and_overflow(tmp_path: Path, monkeypatch, capsys):
   from aslam.env import ActiveSlamEnv
 

@@ -63,6 +63,7 @@ def test_sync_free_hidden_reset_matches_rsl_rl():
     assert (ours.get_hidden_state()[:, [1, 4]] == 0).all() and (ours.get_hidden_state()[:, 0] != 0).any()
 
 
+@pytest.mark.slow
 def test_two_iterations_checkpoint_then_resume(tmp_path: Path):
   root = tmp_path / "runs"
   main(["train", *SMALL, "--iterations", "2", "--log-root", str(root), "--run-name", "t"])
@@ -136,6 +137,7 @@ def _adam_step(ck: dict) -> float:
   return float(next(iter(ck["optimizer_state_dict"]["state"].values()))["step"])
 
 
+@pytest.mark.slow
 def test_resume_continues_iteration_optimizer_and_schedule(tmp_path: Path):
   """2 iterations + resume for 2 against 4 uninterrupted (issue 14).
 
@@ -171,6 +173,7 @@ def test_resume_continues_iteration_optimizer_and_schedule(tmp_path: Path):
   assert cfg["resumed_from"].endswith("model_2.pt")
 
 
+@pytest.mark.slow
 def test_sigterm_stops_after_the_iteration_with_a_checkpoint(tmp_path: Path):
   """A preempted machine's SIGTERM: the run ends with status 0 and a checkpoint of the last iteration."""
   import os

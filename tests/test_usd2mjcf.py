@@ -761,6 +761,7 @@ def test_layer_units_mismatch_warns(tmp_path: Path) -> None:
 # --- CLI and third-party files ----------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_cli_both_entry_points(l_stage: Path, tmp_path: Path, capsys) -> None:
   from aslam.cli import main
 
@@ -795,6 +796,7 @@ def _third_party_usd() -> list[Path]:
 THIRD_PARTY = _third_party_usd()
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not THIRD_PARTY, reason="no USD sample files shipped in installed packages (warp-lang, mujoco)")
 @pytest.mark.parametrize("src", THIRD_PARTY, ids=[p.name for p in THIRD_PARTY])
 def test_third_party_usd_smoke(src: Path, tmp_path: Path) -> None:
@@ -911,6 +913,7 @@ main(["usd2mjcf", sys.argv[2], "-o", sys.argv[3], "--collision", "hull"])
 """
 
 
+@pytest.mark.slow
 def test_sigterm_and_sigkill_during_conversion(l_stage: Path, tmp_path: Path) -> None:
   import hashlib
   import signal

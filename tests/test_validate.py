@@ -77,6 +77,7 @@ def test_rebuilt_factors_have_warps_errors():
 # --- Warp against gtsam on windows -----------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_random_windows_match_gtsam_marginals():
   """200 random windows per mode (sizes 1-15): Warp's newest-pose covariance within 1e-4 relative
   Frobenius of gtsam Marginals, optimized poses within 1e-4, both iterated to convergence."""
@@ -91,6 +92,7 @@ def test_random_windows_match_gtsam_marginals():
   assert moved > 1e-2
 
 
+@pytest.mark.slow
 def test_recorded_env1_windows_match_gtsam_marginals(env1):
   """Windows recorded from env1 rollouts (anchor and marginalize, after the SLAM's own 2 damped
   iterations), iterated to convergence by both from the recorded state."""
@@ -151,6 +153,7 @@ def _sequences(env1, name: str = CONV) -> list[FL.FixedLagSequence]:
   return [FL.sequence_from_windows(_windows(env1, name, e), tr.covs[:, e], 15) for e in range(env1.num_envs)]
 
 
+@pytest.mark.slow
 def test_fixed_lag_matches_gtsam_incremental_smoother(env1):
   """The recorded marginalize-mode stream of the paper's noise models (100 steps, 85
   marginalizations per env) into gtsam.IncrementalFixedLagSmoother with lag L - 1/2:
@@ -170,6 +173,7 @@ def test_fixed_lag_matches_gtsam_incremental_smoother(env1):
     assert rc["oldest_cov_rel"].max() <= 1e-4
 
 
+@pytest.mark.slow
 def test_fixed_lag_difference_is_the_linearization_policy(env1):
   """Calibrated (stiff) odometry: the oldest pose moves ~1e-3 within the step it is the oldest, and
   gtsam's smoother, which freezes its linearization point, differs from Warp by ~1e-3 (bounded

@@ -65,6 +65,7 @@ def _geoms(path: Path) -> dict[str, dict[str, str]]:
   return {g.get("name"): g.attrib for g in ET.parse(path).getroot().find("worldbody").iter("geom")}
 
 
+@pytest.mark.slow
 def test_mjcf_is_what_the_converter_writes(tool, tmp_path: Path) -> None:
   out = tmp_path / "warehouse.xml"
   convert_usd(USD_DIR / "warehouse.usda", out, ConvertConfig(**tool.CONVERT_OPTIONS))

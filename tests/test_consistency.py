@@ -156,3 +156,15 @@ def test_nees_on_env1_rollout():
   assert 0.5 <= m["nees_median"] <= 6.0, m
   assert m_spread["nees_median"] < 0.2, m_spread
   assert m["ate_m"] < 0.1
+
+
+@pytest.mark.slow
+def test_corridor_target_with_the_map_variance_term():
+  """The issue's corridor target: after 8 m of straight travel the along-corridor error is <= 0.15 m
+  with the gradient covariance and the map-variance term (measured 0.044 m mean, 0.076 max over 4
+  robots; the default covariance: 3.7 m), and within the covariance's along-corridor sd."""
+  r = C.corridor({"map": SlamConfig(**{**to_dict(GRADIENT), "map_var_scale": 5.0}), "spread": SlamConfig()}, n=2)
+  assert r["map"]["travel_m"] > 7.9
+  assert r["map"]["along_err_max_m"] <= 0.15, r
+  assert r["map"]["along_sd_m"] >= r["map"]["along_err_m"], r
+  assert r["spread"]["along_err_m"] > 1.0, r

@@ -152,7 +152,8 @@ def record(
   """Drives ``n`` robots of ``scene`` for ``steps`` steps with ``driver`` and records everything.
 
   ``slam_cfg``: the live SLAM (default: the driver's own: the checkpoint's for a policy, else
-  ``SlamConfig()``), its grid replaced by one covering the scene. ``starts`` (n, 3) fixes the spawn poses.
+  ``SlamConfig()``), its grid replaced by one covering the scene. ``starts`` (n, 3) fixes the spawn
+  poses. The loop is ``aslam.agents.drive`` (a run that collided stands still, ``alive`` False).
   """
   from aslam.agents import drive
   from aslam.env.env import ActiveSlamEnv

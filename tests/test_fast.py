@@ -73,7 +73,15 @@ def baseline():
   return _train({}, 2)
 
 
-@pytest.mark.parametrize("fast", [{"sync_free_update": True}, {"graph_policy": True}, {"graph_policy": True, "sync_free_update": True}])
+@pytest.mark.parametrize(
+  "fast",
+  [
+    {"sync_free_update": True},
+    {"graph_policy": True},
+    {"graph_policy": True, "sync_free_update": True},
+    {"graph_policy": True, "sync_free_update": True, "hidden_at_start": True},
+  ],
+)
 def test_exact_variants_give_rsl_rl_parameters(baseline, fast):
   """Same seed -> the same parameters after two iterations (rollouts, returns, 2 x 2 mini-batches each)."""
   runner = _train(fast, 2)
@@ -113,6 +121,8 @@ def test_graph_policy_rebinds_the_normalizer_buffers():
 def test_fast_flags_are_validated():
   from aslam.rl.config import FastConfig, resolve, rsl_rl_cfg, train_config
 
+  with pytest.raises(ValueError, match="hidden_at_start needs"):
+    FastConfig(hidden_at_start=True, sync_free_update=True)
   with pytest.raises(ValueError, match="packed_gru needs"):
     FastConfig(packed_gru=True)
   with pytest.raises(ValueError, match="compile"):
@@ -122,3 +132,10 @@ def test_fast_flags_are_validated():
   cfg = rsl_rl_cfg(resolve(train_config(device="cpu", fast=FastConfig(sync_free_update=True, bf16=True))), privileged=False)
   assert cfg["algorithm"]["class_name"] == "aslam.rl.fast:FastPPO" and cfg["algorithm"]["use_mixed_precision"]
   assert rsl_rl_cfg(resolve(train_config(device="cpu")), privileged=False)["algorithm"]["class_name"] == "PPO"
+
+
+def test_hidden_at_start_keeps_no_per_step_states():
+  runner = _train({"graph_policy": True, "sync_free_update": True, "hidden_at_start": True}, 1)
+  st = runner.alg.storage
+  assert st.saved_hidden_state_a is None and st.saved_hidden_state_c is None
+  assert st.hidden_at_start[0].shape == (1, 6, 256) and st.hidden_at_start[1].shape == (1, 6, 256)

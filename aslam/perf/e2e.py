@@ -15,10 +15,17 @@ __all__ = ["E2E_VARIANTS", "run"]
 
 E2E_VARIANTS = {
   "rsl-rl": {},
-  "exact fast": {"graph_policy": True, "graph_env": True, "sync_free_update": True},
-  "exact fast + tf32": {"graph_policy": True, "graph_env": True, "sync_free_update": True, "tf32": True},
-  "exact fast + tf32 + packed": {"graph_policy": True, "graph_env": True, "sync_free_update": True, "tf32": True, "packed_gru": True},
-  "exact fast + bf16": {"graph_policy": True, "graph_env": True, "sync_free_update": True, "bf16": True},
+  "exact fast": {"graph_policy": True, "graph_env": True, "sync_free_update": True, "hidden_at_start": True},
+  "exact fast + tf32": {"graph_policy": True, "graph_env": True, "sync_free_update": True, "hidden_at_start": True, "tf32": True},
+  "exact fast + tf32 + packed": {
+    "graph_policy": True,
+    "graph_env": True,
+    "sync_free_update": True,
+    "hidden_at_start": True,
+    "tf32": True,
+    "packed_gru": True,
+  },
+  "exact fast + bf16": {"graph_policy": True, "graph_env": True, "sync_free_update": True, "hidden_at_start": True, "bf16": True},
 }
 """Named FastConfig settings compared end to end."""
 

@@ -339,9 +339,11 @@ def _main(argv: list[str]) -> None:
     e = env_bytes_per_env()
     print(f"env arrays (sim, mjData, lidar, SLAM, visited cells, env state): {e / 2**20:.3f} MB per env (marginal, CPU builds)")
     for t, m in ((512, 25), (128, 4), (64, 4)):
-      lb = learner_bytes_per_env(t, m)
-      parts = ", ".join(f"{k} {v / 2**20:.3f}" for k, v in lb.items())
-      print(f"learner at T={t}, {m} mini-batches: {parts} MB per env; total with the env {(e + sum(lb.values())) / 2**20:.3f} MB per env")
+      for has in (False, True):
+        lb = learner_bytes_per_env(t, m, hidden_at_start=has)
+        parts = ", ".join(f"{k} {v / 2**20:.3f}" for k, v in lb.items())
+        tag = " (fast.hidden_at_start)" if has else ""
+        print(f"learner at T={t}, {m} mini-batches{tag}: {parts} MB per env; total with the env {(e + sum(lb.values())) / 2**20:.3f} MB per env")
     return
   ceil = None
   if a.measure_ceilings:
@@ -362,10 +364,6 @@ def _main(argv: list[str]) -> None:
   print(format_floor(rows, ceil))
   if a.out:
     a.out.write_text(json.dumps({"ceilings": ceil or DEFAULT_CEILINGS, "floor": rows}, indent=1))
-
-
-if __name__ == "__main__":
-  _main(sys.argv[1:])
 
 
 def _array_bytes(objs) -> dict[int, int]:
@@ -413,13 +411,24 @@ def env_bytes_per_env(scene: str = "env1", sizes=(4, 12)) -> float:
 
 
 def learner_bytes_per_env(
-  steps_per_env: int, num_mini_batches: int, obs: int = 130, hidden: int = 256, mlp=(256, 256), traj_per_env: float = 1.2
+  steps_per_env: int,
+  num_mini_batches: int,
+  obs: int = 130,
+  hidden: int = 256,
+  mlp=(256, 256),
+  traj_per_env: float = 1.2,
+  hidden_at_start: bool = False,
 ) -> dict[str, float]:
   """Bytes per env of rsl-rl's rollout storage and of one recurrent mini-batch's autograd state
-  (the peak of the update) for T = ``steps_per_env``, both models recurrent."""
+  (the peak of the update) for T = ``steps_per_env``, both models recurrent; ``hidden_at_start``:
+  the recurrent states kept at the rollout's start only (``FastConfig.hidden_at_start``)."""
   T, f4 = steps_per_env, 4
-  per_step = obs + 2 + 1 + 1 + 1 + 1 + 1 + 1 + 4 + 2 * hidden  # obs, action, reward, done, value, log p, return, advantage, params, 2 hidden
-  storage = T * per_step * f4
+  per_step = obs + 2 + 1 + 1 + 1 + 1 + 1 + 1 + 4  # obs, action, reward, done, value, log p, return, advantage, params
+  storage = (T * (per_step + (0 if hidden_at_start else 2 * hidden)) + (2 * hidden if hidden_at_start else 0)) * f4
   padded_obs = T * traj_per_env * obs * f4
   act = 2 * T * (traj_per_env * 5 * hidden + 2 * sum(mlp) + hidden) * f4  # GRU gates + output (padded), MLP in/out, unpadded latent
   return {"storage": storage, "padded_obs": padded_obs, "update_activations": act / num_mini_batches}
+
+
+if __name__ == "__main__":
+  _main(sys.argv[1:])

@@ -31,10 +31,11 @@ LEARNER_VARIANTS: dict[str, dict[str, Any]] = {
   "sync-free, packed gru": {"sync_free_update": True, "packed_gru": True},
   "graph policy": {"graph_policy": True},
   "exact (graph + sync-free)": {"graph_policy": True, "sync_free_update": True},
+  "exact + hidden at start": {"graph_policy": True, "sync_free_update": True, "hidden_at_start": True},
   "tf32": {"tf32": True},
   "bf16 autocast": {"bf16": True},
-  "exact + tf32": {"graph_policy": True, "sync_free_update": True, "tf32": True},
-  "exact + tf32 + packed": {"graph_policy": True, "sync_free_update": True, "packed_gru": True, "tf32": True},
+  "exact + tf32": {"graph_policy": True, "sync_free_update": True, "hidden_at_start": True, "tf32": True},
+  "exact + tf32 + packed": {"graph_policy": True, "sync_free_update": True, "hidden_at_start": True, "packed_gru": True, "tf32": True},
   "compile": {"compile": "default"},
 }
 """Named ``FastConfig`` settings compared by ``bench --what learner``."""

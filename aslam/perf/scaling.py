@@ -94,7 +94,7 @@ def measure_one(n: int, scene: str = "env1", device: str | None = None, steps_pe
   mem["env_stepped"] = _mem(dev, device)
   variants = [("rsl-rl", FastConfig())]
   if fast:
-    variants.append(("exact fast", FastConfig(graph_policy=True, graph_env=True, sync_free_update=True)))
+    variants.append(("exact fast", FastConfig(graph_policy=True, graph_env=True, sync_free_update=True, hidden_at_start=True)))
   for name, fc in variants:
     try:
       c = resolve(train_config(scene=scene, num_envs=n, device=device, steps_per_env=steps_per_env, ppo=PPOConfig(num_mini_batches=4), fast=fc))

@@ -93,6 +93,11 @@ class FastConfig:
   packed_gru: bool = False
   """Exact up to rounding (needs sync_free_update). The recurrent mini-batches run the GRU on packed
   sequences (cuDNN skips the padding) instead of padded ones."""
+  hidden_at_start: bool = False
+  """Exact (needs graph_policy and sync_free_update). The rollout keeps each env's recurrent states
+  at the rollout's start only, not at every step (rsl-rl stores 2 x 256 floats per env-step and reads
+  them only at trajectory starts, where they are the rollout-start state or, after an episode end,
+  zero): 1 MB less per env at 512 steps."""
   tf32: bool = False
   """Precision. TF32 tensor-core matmuls and cuDNN for the float32 learner (10-bit mantissa products)."""
   bf16: bool = False
@@ -101,6 +106,8 @@ class FastConfig:
   """torch.compile mode for actor and critic ('' off; 'default' or 'max-autotune-no-cudagraphs')."""
 
   def __post_init__(self) -> None:
+    if self.hidden_at_start and not (self.graph_policy and self.sync_free_update):
+      raise ValueError("fast.hidden_at_start needs fast.graph_policy and fast.sync_free_update (aslam's rollout writer and mini-batch generator)")
     if self.packed_gru and not self.sync_free_update:
       raise ValueError("fast.packed_gru needs fast.sync_free_update (the packed GRU runs in aslam's mini-batch generator)")
     if self.compile and (self.graph_policy or self.compile not in ("default", "max-autotune-no-cudagraphs")):

@@ -108,7 +108,19 @@ def recurrent_batches(storage: RolloutStorage, num_mini_batches: int, num_epochs
     hs = [h.permute(2, 0, 1, 3)[st_env] for h in saved]
     return hs
 
-  ha, hc = hidden(st.saved_hidden_state_a), hidden(st.saved_hidden_state_c)
+  start = getattr(st, "hidden_at_start", None)
+  if start is not None:  # PolicyStep(hidden_at_start): the states at t = 0; after an episode end they are 0
+
+    def hidden(h0):
+      if h0 is None:
+        return None
+      out = h0.new_zeros(lay["count"], h0.shape[0], h0.shape[2])
+      out[lay["traj"][0]] = h0.permute(1, 0, 2)
+      return [out]
+
+    ha, hc = hidden(start[0]), hidden(start[1])
+  else:
+    ha, hc = hidden(st.saved_hidden_state_a), hidden(st.saved_hidden_state_c)
 
   def pick(hs, first: int, last: int):
     if hs is None:
@@ -167,6 +179,8 @@ class FastPPO(PPO):
   def update(self) -> dict[str, float]:
     recurrent = self.actor.is_recurrent or self.critic.is_recurrent
     if not self.sync_free_update or self.rnd or self.symmetry or not recurrent:
+      if getattr(self.storage, "hidden_at_start", None) is not None:
+        raise RuntimeError("the rollout kept recurrent states at its start only (fast.hidden_at_start): rsl-rl's update cannot read them")
       return super().update()
     adaptive = self.desired_kl is not None and self.schedule == "adaptive"
     sums = torch.zeros(3, device=self.device)
@@ -280,7 +294,7 @@ class PolicyStep:
   graphs, captured on the first ``act`` (the eager first step also loads every kernel).
   """
 
-  def __init__(self, alg: PPO, obs: TensorDict, capture: bool = True):
+  def __init__(self, alg: PPO, obs: TensorDict, capture: bool = True, hidden_at_start: bool = False):
     self.alg = alg
     st = alg.storage
     self.device = torch.device(alg.device)
@@ -305,10 +319,16 @@ class PolicyStep:
       h = rnn.hidden_state
       self.h.append(h.clone() if h is not None else torch.zeros(rnn.rnn.num_layers, n, rnn.rnn.hidden_size, device=self.device))
     ha, hc = self.h
-    if ha is not None and st.saved_hidden_state_a is None:
-      st.saved_hidden_state_a = [torch.zeros(st.num_transitions_per_env, *ha.shape, device=self.device)]
-    if hc is not None and st.saved_hidden_state_c is None:
-      st.saved_hidden_state_c = [torch.zeros(st.num_transitions_per_env, *hc.shape, device=self.device)]
+    self.hidden_at_start = hidden_at_start
+    self.h0 = [h.clone() if h is not None else None for h in self.h]
+    """The recurrent states at the rollout's start (``hidden_at_start``: all the update needs)."""
+    if hidden_at_start:
+      st.hidden_at_start = self.h0
+    else:
+      if ha is not None and st.saved_hidden_state_a is None:
+        st.saved_hidden_state_a = [torch.zeros(st.num_transitions_per_env, *ha.shape, device=self.device)]
+      if hc is not None and st.saved_hidden_state_c is None:
+        st.saved_hidden_state_c = [torch.zeros(st.num_transitions_per_env, *hc.shape, device=self.device)]
     self._act_graph: CudaGraph | None = None
     self._proc_graph: CudaGraph | None = None
     self._buffers: dict[str, torch.Tensor] = {}
@@ -324,10 +344,11 @@ class PolicyStep:
     ha, hc = self.h
     for m, h in ((alg._raw_actor, ha), (alg._raw_critic, hc)):
       _bind_hidden(m, h)
-    if ha is not None:
-      st.saved_hidden_state_a[0].index_copy_(0, i, ha[None])
-    if hc is not None:
-      st.saved_hidden_state_c[0].index_copy_(0, i, hc[None])
+    if not self.hidden_at_start:
+      if ha is not None:
+        st.saved_hidden_state_a[0].index_copy_(0, i, ha[None])
+      if hc is not None:
+        st.saved_hidden_state_c[0].index_copy_(0, i, hc[None])
     actions = actor(self.obs_in, stochastic_output=True).detach()
     values = critic(self.obs_in).detach()
     log_prob = actor.get_output_log_prob(actions).detach()
@@ -365,6 +386,9 @@ class PolicyStep:
   def begin(self) -> None:
     self.idx.zero_()
     self.steps = 0
+    for h0, h in zip(self.h0, self.h):
+      if h is not None:
+        h0.copy_(h)
     if not self._buffers:  # the tensors the graphs will read (kept by after_update)
       self._buffers = self._snapshot()
 

@@ -278,7 +278,7 @@ class AslamRunner(OnPolicyRunner):
     if self._policy_step is None:
       from aslam.rl.fast import PolicyStep
 
-      self._policy_step = PolicyStep(self.alg, obs)
+      self._policy_step = PolicyStep(self.alg, obs, hidden_at_start=self.fast.hidden_at_start)
     return self._policy_step
 
   def _rollout_env(self):

@@ -16,7 +16,6 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Literal
 
-import numpy as np
 import torch
 import warp as wp
 
@@ -163,7 +162,7 @@ def slam_accuracy(scene: str, device: str, n: int = 64, steps: int = 600, seed: 
   ``aslam.agents.drive`` (no auto-reset; an env that touches an obstacle stands still and is left out)."""
   from aslam.agents import WanderAgent, drive
   from aslam.env import ActiveSlamEnv, EnvConfig
-  from aslam.metrics import lagged_correlation
+  from aslam.metrics import lagged_correlation, rmse
   from aslam.sim import SimConfig
   from aslam.slam import SlamConfig
   from aslam.uncertainty import u_fixed
@@ -183,7 +182,7 @@ def slam_accuracy(scene: str, device: str, n: int = 64, steps: int = 600, seed: 
   collided = torch.stack(cols).cpu().numpy().any(0)
   keep = ~collided
   if keep.any():
-    ate = float(np.sqrt(np.mean(err[:, keep] ** 2)))
+    ate = rmse(err[:, keep])
     best_lag, best_r = lagged_correlation(err[:, keep], u[:, keep])
   else:  # every robot touched an obstacle
     ate, best_lag, best_r = float("nan"), 0, float("nan")

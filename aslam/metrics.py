@@ -30,6 +30,7 @@ from aslam.slam.grid import cell_walk, cell_walk_next, lidar_origin
 __all__ = [
   "visited_cells",
   "episode_end",
+  "rmse",
   "ate_rmse",
   "lagged_correlation",
   "explored_fraction",
@@ -62,12 +63,17 @@ def episode_end(contact: np.ndarray, steps: int | None = None) -> tuple[np.ndarr
   return collided, first.astype(np.int64)
 
 
+def rmse(err) -> float:
+  """sqrt(mean(err^2)) over all entries of ``err`` (e.g. position-error norms); NaN when empty."""
+  err = np.asarray(err, dtype=np.float64)
+  return float(np.sqrt(np.mean(err**2))) if err.size else float("nan")
+
+
 def ate_rmse(gt: np.ndarray, est: np.ndarray) -> float:
-  """RMSE of the position error between (T, >=2) trajectories (NaN for T = 0)."""
+  """ATE: RMSE of the position error between (..., >=2) trajectories (x, y first), pooled over all
+  leading axes, no alignment (both start at the known reset pose); NaN when empty."""
   gt, est = np.asarray(gt, dtype=np.float64), np.asarray(est, dtype=np.float64)
-  if len(gt) == 0:
-    return float("nan")
-  return float(np.sqrt(np.mean(np.sum((gt[:, :2] - est[:, :2]) ** 2, axis=1))))
+  return rmse(np.linalg.norm(gt[..., :2] - est[..., :2], axis=-1))
 
 
 def lagged_correlation(err: np.ndarray, u: np.ndarray, max_lag: int = 50) -> tuple[int, float]:

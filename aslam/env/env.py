@@ -200,25 +200,25 @@ class ActiveSlamEnv(VecEnv):
   def step_command(self, command: torch.Tensor, check_sim: bool = True) -> tuple[TensorDict, torch.Tensor, torch.Tensor, dict]:
     """``step`` from commands (N, 2) (v, w) as they are (the agents of ``aslam.agents``)."""
     prof = self.stage_times is not None
-    t = self._tick(None, 0.0) if prof else 0.0
-    self._step_sim(command, check_sim)
+    t = self.tick(None, 0.0) if prof else 0.0
+    self.step_sim(command, check_sim)
     if prof:
-      t = self._tick("sim", t)
-    return self._step_rest(t)
+      t = self.tick("sim", t)
+    return self.step_rest(t)
 
-  def _step_sim(self, command: torch.Tensor, check_sim: bool = True) -> None:
+  def step_sim(self, command: torch.Tensor, check_sim: bool = True) -> None:
     """The first part of a step: the command and the sim's step (its own CUDA graph)."""
     self.command.copy_(command.to(self.device, torch.float32))
     self.sim.step(self.command, check=check_sim)
 
-  def _step_rest(self, t: float = 0.0) -> tuple[TensorDict, torch.Tensor, torch.Tensor, dict]:
+  def step_rest(self, t: float = 0.0) -> tuple[TensorDict, torch.Tensor, torch.Tensor, dict]:
     """The rest of a step after the sim (SLAM, U, visited cells, reward, statistics, resets,
     observation): plain kernels only, what ``aslam.env.graph`` captures as one CUDA graph."""
     cfg, rc, sim = self.cfg, self.cfg.reward, self.sim
     prof = self.stage_times is not None
     poses, cov = self.slam.step(sim.ranges, sim.odom)
     if prof:
-      t = self._tick("slam", t)
+      t = self.tick("slam", t)
     u = self.uncertainty(cov).to(self.device, torch.float32)
     u_prev = torch.where(self.fresh, u, self.u)
     self.episode_length_buf += 1
@@ -260,15 +260,15 @@ class ActiveSlamEnv(VecEnv):
     self.time_outs.copy_(timeout)
     self.last_reward_terms = terms
     if prof:
-      t = self._tick("reward", t)
+      t = self.tick("reward", t)
     if cfg.auto_reset:
       self._reset_masked(done)
     self._obs = self._observe()
     if prof:
-      self._tick("reset_obs", t)
+      self.tick("reset_obs", t)
     return self._obs, reward, done.long(), {"time_outs": timeout, "log": log}
 
-  def _tick(self, stage: str | None, t0: float) -> float:
+  def tick(self, stage: str | None, t0: float) -> float:
     """Profiling: synchronizes the device, adds the time since ``t0`` to ``stage``; returns now."""
     if self.device.type == "cuda":
       torch.cuda.synchronize(self.device)
@@ -285,7 +285,7 @@ class ActiveSlamEnv(VecEnv):
     poses = self.sim.spawn_poses_np
     if self.cfg.spawn_clearance > 0:
       segs = obstacle_segments(self.sim.mjm, self.sim.robot.body_id)
-      clr = clearance(lidar_positions(poses, self.sim.robot.lidar_pos), segs)
+      clr = clearance(lidar_positions(poses, self.sim.lidar_geometry.mount), segs)
       keep = clr >= self.cfg.spawn_clearance
       if not keep.any():
         raise SpawnError(

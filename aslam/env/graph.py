@@ -48,7 +48,7 @@ class GraphedEnvStep:
     self._check_every = max(1, int(env.sim.cfg.overflow_check_every))
 
   def _rest(self) -> None:
-    self.out = self.env._step_rest()
+    self.out = self.env.step_rest()
 
   def _capture(self) -> None:
     env = self.env
@@ -67,10 +67,10 @@ class GraphedEnvStep:
     """One control step (captured on the second call on CUDA); returns env.step's tuple."""
     env = self.env
     prof = env.stage_times is not None  # profiling syncs inside the step: never capture then
-    t0 = env._tick(None, 0.0) if prof else 0.0
-    env._step_sim(action_to_command(actions.to(env.device, torch.float32), env.cfg.action), check_sim=False)
+    t0 = env.tick(None, 0.0) if prof else 0.0
+    env.step_sim(action_to_command(actions.to(env.device, torch.float32), env.cfg.action), check_sim=False)
     if prof:
-      t0 = env._tick("sim", t0)
+      t0 = env.tick("sim", t0)
     if self.capture and self.graph is None and self.steps > 0 and not prof:
       try:
         self._capture()
@@ -81,9 +81,9 @@ class GraphedEnvStep:
     if self.graph is not None:
       self.graph.replay()
       if prof:  # one stage: everything after the sim
-        env._tick("after sim (graph)", t0)
+        env.tick("after sim (graph)", t0)
     else:
-      self.out = env._step_rest(t0)
+      self.out = env.step_rest(t0)
     self.steps += 1
     if self.steps % self._check_every == 0:
       self.env.sim.check()

@@ -65,8 +65,10 @@ def run_graph(ro: synthetic.SyntheticRun, cfg: GtsamSlamConfig | None = None) ->
 
 
 def ate(poses: np.ndarray, gt: np.ndarray) -> float:
-  """RMS of the position error (m), no alignment (both start at the known reset pose)."""
-  return float(np.sqrt(np.mean(np.sum((poses[:, :2] - gt[:, :2]) ** 2, axis=1))))
+  """RMS of the position error (m), no alignment (``aslam.metrics.ate_rmse``)."""
+  from aslam.metrics import ate_rmse
+
+  return ate_rmse(gt, poses)
 
 
 def cost_table(run: GraphRun, bin_steps: int = 500) -> str:

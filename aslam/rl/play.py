@@ -12,7 +12,6 @@ osmesa, and imageio or an ffmpeg binary).
 from __future__ import annotations
 
 import dataclasses
-import math
 import shutil
 import subprocess
 from pathlib import Path
@@ -23,6 +22,7 @@ import torch
 
 from aslam.env import ActiveSlamEnv
 from aslam.env.spawn import obstacle_segments
+from aslam.metrics import rmse
 from aslam.rl.export import load_policy
 from aslam.rl.runner import find_checkpoint
 
@@ -265,7 +265,7 @@ def play(
     "collided": collided,
     "new_cells": cells,
     "return": ret,
-    "ate_rmse": float(math.sqrt(np.mean(err**2))),
+    "ate_rmse": rmse(err),
     "u_mean": float(np.mean(us)) if us else 0.0,
     "png": str(out),
   }

@@ -290,6 +290,7 @@ def masked_lagged_correlation(err: np.ndarray, u: np.ndarray, alive: np.ndarray,
 
 def metrics(truth: np.ndarray, est: np.ndarray, cov: np.ndarray, alive: np.ndarray, ucfg: UncertaintyConfig | None = None, max_lag: int = 50) -> dict:
   """The protocol's numbers for one SLAM trace (module docstring); steps t >= 1 while alive."""
+  from aslam.metrics import rmse
   from aslam.uncertainty import u_fixed
 
   ucfg = ucfg or UncertaintyConfig()
@@ -305,7 +306,7 @@ def metrics(truth: np.ndarray, est: np.ndarray, cov: np.ndarray, alive: np.ndarr
   return {
     "runs": int(al.shape[1]),
     "steps_scored": int(al.sum()),
-    "ate_m": float(np.sqrt(np.mean(err[al] ** 2))) if al.any() else float("nan"),
+    "ate_m": rmse(err[al]),
     "nees_mean": float(qa.mean()) if len(qa) else float("nan"),
     "nees_median": float(np.median(qa)) if len(qa) else float("nan"),
     "nees_in_band": float(np.mean((qa >= lo) & (qa <= hi))) if len(qa) else float("nan"),

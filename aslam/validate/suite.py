@@ -199,9 +199,10 @@ def nees(truth: np.ndarray, est: np.ndarray, covs: np.ndarray) -> np.ndarray:
 
 
 def ate(truth: np.ndarray, est: np.ndarray) -> float:
-  """RMS position error (m), no alignment (both start at the known reset pose)."""
-  d = np.asarray(est)[..., :2] - np.asarray(truth)[..., :2]
-  return float(np.sqrt(np.mean(np.sum(d**2, axis=-1))))
+  """RMS position error (m), no alignment (``aslam.metrics.ate_rmse``)."""
+  from aslam.metrics import ate_rmse
+
+  return ate_rmse(truth, est)
 
 
 def recorded_windows(trace: Trace, steps: list[int] | None = None) -> list[dict]:

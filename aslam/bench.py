@@ -10,7 +10,6 @@ the same process, on the same card.
 from __future__ import annotations
 
 import json
-import statistics
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -19,32 +18,9 @@ from typing import Literal
 import torch
 import warp as wp
 
+from aslam.warp_util import time_stage
+
 __all__ = ["bench", "time_stage"]
-
-
-def time_stage(fn, device: str, reps: int = 20, repeats: int = 5, warmup: int = 3, graph: bool = True) -> float:
-  """Median milliseconds per call of ``fn`` (a launch sequence), as a graph on CUDA."""
-  dev = wp.get_device(device)
-  with wp.ScopedDevice(device):
-    fn()
-    wp.synchronize_device(device)
-    g = None
-    if dev.is_cuda and graph:
-      with wp.ScopedCapture(device) as cap:
-        fn()
-      g = cap.graph
-    run = (lambda: wp.capture_launch(g)) if g is not None else fn
-    for _ in range(warmup):
-      run()
-    wp.synchronize_device(device)
-    times = []
-    for _ in range(repeats):
-      t0 = time.perf_counter()
-      for _ in range(reps):
-        run()
-      wp.synchronize_device(device)
-      times.append((time.perf_counter() - t0) * 1e3 / reps)
-  return statistics.median(times)
 
 
 @dataclass

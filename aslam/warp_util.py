@@ -1,14 +1,25 @@
-"""Running Warp launch sequences from torch code: captured graphs on the caller's stream."""
+"""Running Warp launch sequences from torch code (captured graphs on the caller's stream) and timing them."""
 
 from __future__ import annotations
 
+import statistics
+import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 
 import torch
 import warp as wp
 
-__all__ = ["GraphRunner", "default_device", "default_num_envs", "torch_device", "PER_ENV_BLOCK_DIM", "enclosing_capture", "launch_stream"]
+__all__ = [
+  "GraphRunner",
+  "time_stage",
+  "default_device",
+  "default_num_envs",
+  "torch_device",
+  "PER_ENV_BLOCK_DIM",
+  "enclosing_capture",
+  "launch_stream",
+]
 
 _ENCLOSING: dict[int, wp.Stream] = {}
 """CUDA device ordinal -> the Warp stream of an enclosing torch graph capture (``enclosing_capture``)."""
@@ -113,3 +124,28 @@ class GraphRunner:
     self._reset_mask_t.copy_(torch.as_tensor(mask, device=self.torch_device).to(self._reset_mask_t.dtype))
     self._reset_pose_t.copy_(torch.as_tensor(poses, dtype=torch.float32, device=self.torch_device))
     self._run(self._reset_graph, self._reset_impl)
+
+
+def time_stage(fn, device: str, reps: int = 20, repeats: int = 5, warmup: int = 3, graph: bool = True) -> float:
+  """Median milliseconds per call of ``fn`` (a launch sequence), as a graph on CUDA."""
+  dev = wp.get_device(device)
+  with wp.ScopedDevice(device):
+    fn()
+    wp.synchronize_device(device)
+    g = None
+    if dev.is_cuda and graph:
+      with wp.ScopedCapture(device) as cap:
+        fn()
+      g = cap.graph
+    run = (lambda: wp.capture_launch(g)) if g is not None else fn
+    for _ in range(warmup):
+      run()
+    wp.synchronize_device(device)
+    times = []
+    for _ in range(repeats):
+      t0 = time.perf_counter()
+      for _ in range(reps):
+        run()
+      wp.synchronize_device(device)
+      times.append((time.perf_counter() - t0) * 1e3 / reps)
+  return statistics.median(times)

@@ -95,7 +95,7 @@ class EnvConfig:
   (for play/evaluation, which stops at the end of the episode)."""
   spawn_clearance: float = 0.35
   """Spawn poses keep at least this 2D distance (m) between the lidar centre and any static obstacle
-  (aslam.env.spawn): above collision_range, so no episode ends before the robot moves; 0 keeps all of
+  (aslam.sim.clearance): above collision_range, so no episode ends before the robot moves; 0 keeps all of
   the sim's candidates."""
   u_at_reset: float = 0.0
   """U shown in the observation right after a reset (the start pose is known). On the first step of

@@ -31,11 +31,11 @@ from rsl_rl.env import VecEnv
 from tensordict import TensorDict
 
 from aslam.env.config import EnvConfig, action_to_command, obs_dim
-from aslam.env.spawn import clearance, lidar_positions, obstacle_segments
 from aslam.env.visited import VisitedCells
 from aslam.reward import REWARD_TERMS, cell_increment, compute_reward
 from aslam.se2 import wrap
 from aslam.sim import BatchSim, SpawnError
+from aslam.sim.clearance import clearance, lidar_positions, obstacle_segments
 from aslam.slam import SlamBackend, WarpSlam
 from aslam.slam.toy import GroundTruthNoiseSlam
 from aslam.uncertainty import UncertaintySignal

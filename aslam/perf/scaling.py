@@ -59,12 +59,11 @@ def _time(fn, dev: torch.device, k: int) -> float:
 
 def measure_one(n: int, scene: str = "env1", device: str | None = None, steps_per_env: int = 32, reps: int = 10, fast: bool = True) -> dict[str, Any]:
   """The rows of one N (see the module docstring); ``mem`` holds the memory after each build."""
-  from aslam.bench import time_stage
   from aslam.env import ActiveSlamEnv
   from aslam.env.graph import GraphedEnvStep
   from aslam.rl.config import FastConfig, PPOConfig, resolve, rsl_rl_cfg, train_config
   from aslam.rl.runner import AslamRunner
-  from aslam.warp_util import default_device
+  from aslam.warp_util import default_device, time_stage
 
   wp.config.quiet = True
   device = device or default_device()

@@ -21,10 +21,10 @@ import numpy as np
 import torch
 
 from aslam.env import ActiveSlamEnv
-from aslam.env.spawn import obstacle_segments
 from aslam.metrics import rmse
 from aslam.rl.export import load_policy
 from aslam.rl.runner import find_checkpoint
+from aslam.sim.clearance import obstacle_segments
 
 __all__ = ["play", "plot_rollout"]
 

@@ -169,7 +169,7 @@ def _obstacles_2d(layout: MazeLayout, ox: float, oy: float) -> tuple[list[np.nda
 
 def obstacle_clearance(points: np.ndarray, polys: list[np.ndarray], circles: np.ndarray) -> np.ndarray:
   """(K,) signed-free 2D distance from points (K, 2) to the obstacles: 0 inside any obstacle."""
-  from aslam.env.spawn import clearance
+  from aslam.sim.clearance import clearance
 
   segs = np.concatenate([np.concatenate([p, np.roll(p, -1, axis=0)], axis=1) for p in polys]) if polys else np.zeros((0, 4))
   d = clearance(points, segs)

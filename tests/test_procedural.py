@@ -10,7 +10,7 @@ import pytest
 from scipy import ndimage
 
 from aslam.scenes import load_layouts, write_scenes
-from aslam.scenes.maze import _obstacle_polys, rough_bumps
+from aslam.scenes.maze import obstacle_polys, rough_bumps
 from aslam.scenes.procedural import (
   TEST_SEEDS,
   TRAIN_SEEDS,
@@ -69,7 +69,7 @@ def _raster(layout, res=0.05):
   X, Y = np.meshgrid(xc, yc)
   occ = np.zeros((ny, nx), dtype=bool)
   pts = np.stack([X.ravel(), Y.ravel()], 1)
-  for poly in _obstacle_polys(layout) + rough_bumps(layout):
+  for poly in obstacle_polys(layout) + rough_bumps(layout):
     inside = np.ones(len(pts), dtype=bool)
     for i in range(len(poly)):  # convex, CCW
       a, b = poly[i], poly[(i + 1) % len(poly)]

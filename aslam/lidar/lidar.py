@@ -93,7 +93,7 @@ def beam_ray(qpos: wp.array2d[float], w: int, qadr: wp.vec3i, mount: wp.vec3, an
 
 
 @wp.func
-def _reading(hit: bool, d: float, rng: wp.uint32, noise_sd: float, resolution: float, rmin: float, rmax: float) -> float:
+def lidar_reading(hit: bool, d: float, rng: wp.uint32, noise_sd: float, resolution: float, rmin: float, rmax: float) -> float:
   if not hit or d > rmax:
     return rmax
   if d < rmin:
@@ -139,7 +139,7 @@ def _scan_mesh(
       hit = True
   true_out[w, b] = d
   rng = wp.rand_init(hash_seed(seed, w), counter_in[w] * angles.shape[1] + b)
-  ranges_out[w, b] = _reading(hit, d, rng, noise_sd, resolution, rmin, rmax)
+  ranges_out[w, b] = lidar_reading(hit, d, rng, noise_sd, resolution, rmin, rmax)
 
 
 @wp.kernel
@@ -183,7 +183,7 @@ def _noise_from_dist(
   d = dist_in[w, b]
   true_out[w, b] = d
   rng = wp.rand_init(hash_seed(seed, w), counter_in[w] * nbeam + b)
-  ranges_out[w, b] = _reading(d >= 0.0, d, rng, noise_sd, resolution, rmin, rmax)
+  ranges_out[w, b] = lidar_reading(d >= 0.0, d, rng, noise_sd, resolution, rmin, rmax)
 
 
 @wp.kernel

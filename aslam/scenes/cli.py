@@ -94,14 +94,14 @@ def draw_layouts(layouts, path: Path, cols: int = 5) -> None:
   import matplotlib.pyplot as plt
   from matplotlib.patches import Polygon
 
-  from aslam.scenes.maze import _obstacle_polys, rough_bumps
+  from aslam.scenes.maze import obstacle_polys, rough_bumps
 
   rows = (len(layouts) + cols - 1) // cols
   fig, axs = plt.subplots(rows, cols, figsize=(4 * cols, 3 * rows), squeeze=False)
   for ax in axs.ravel():
     ax.axis("off")
   for ax, L in zip(axs.ravel(), layouts):
-    for p in _obstacle_polys(L):
+    for p in obstacle_polys(L):
       ax.add_patch(Polygon(p, color="k", lw=0))
     for p in rough_bumps(L):
       ax.add_patch(Polygon(p, color="tab:red", lw=0))

@@ -252,7 +252,7 @@ def _check_geometry(layout: MazeLayout, warn_overlaps: bool = True) -> None:
   tol = 1e-9
   circles = [np.array([[x - r, y - r], [x + r, y + r]]) for x, y, r in layout.circles]
   for kind, items in (
-    ("rects", [_rect_poly(*r) for r in layout.rects]),
+    ("rects", [rect_poly(*r) for r in layout.rects]),
     ("tris", [np.array(t).reshape(3, 2) for t in layout.tris]),
     ("circles", circles),
   ):
@@ -271,7 +271,7 @@ def _check_geometry(layout: MazeLayout, warn_overlaps: bool = True) -> None:
       )
   if not warn_overlaps:
     return
-  polys = _obstacle_polys(layout)[4:]
+  polys = obstacle_polys(layout)[4:]
   labels = [f"rects[{i}]" for i in range(len(layout.rects))] + [f"tris[{i}]" for i in range(len(layout.tris))]
   labels += [f"circles[{i}]" for i in range(len(layout.circles))]
   grid = _PolyGrid(max(w, h) / 64)
@@ -289,7 +289,7 @@ def _check_size(layout: MazeLayout, limits: LayoutLimits) -> None:
   n = 4 + len(layout.rects) + len(layout.tris) + len(layout.circles)
   if layout.rough is not None:
     segments = 0
-    polys = _obstacle_polys(layout)
+    polys = obstacle_polys(layout)
     for poly in polys[: len(polys) - len(layout.circles)]:
       edges = np.linalg.norm(np.roll(poly, -1, axis=0) - poly, axis=1)
       segments += int(np.floor(edges / layout.rough.length + 1e-6).sum())
@@ -354,11 +354,11 @@ def _signed_area(poly: np.ndarray) -> float:
   return 0.5 * float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
 
 
-def _ccw(poly: np.ndarray) -> np.ndarray:
+def ccw(poly: np.ndarray) -> np.ndarray:
   return poly if _signed_area(poly) > 0 else poly[::-1].copy()
 
 
-def _rect_poly(x: float, y: float, w: float, h: float) -> np.ndarray:
+def rect_poly(x: float, y: float, w: float, h: float) -> np.ndarray:
   return np.array([[x, y], [x + w, y], [x + w, y + h], [x, y + h]], dtype=np.float64)
 
 
@@ -374,12 +374,12 @@ def _overlap(a: np.ndarray, b: np.ndarray, tol: float = 1e-7) -> bool:
   return True
 
 
-def _obstacle_polys(layout: MazeLayout) -> list[np.ndarray]:
+def obstacle_polys(layout: MazeLayout) -> list[np.ndarray]:
   w, h = layout.arena
   b = layout.border
-  border = [_rect_poly(0, 0, w, b), _rect_poly(0, h - b, w, b), _rect_poly(0, b, b, h - 2 * b), _rect_poly(w - b, b, b, h - 2 * b)]
-  rects = [_rect_poly(*r) for r in layout.rects]
-  tris = [_ccw(np.array(t, dtype=np.float64).reshape(3, 2)) for t in layout.tris]
+  border = [rect_poly(0, 0, w, b), rect_poly(0, h - b, w, b), rect_poly(0, b, b, h - 2 * b), rect_poly(w - b, b, b, h - 2 * b)]
+  rects = [rect_poly(*r) for r in layout.rects]
+  tris = [ccw(np.array(t, dtype=np.float64).reshape(3, 2)) for t in layout.tris]
   return border + rects + tris + [_circle_poly(*c) for c in layout.circles]
 
 
@@ -396,8 +396,8 @@ def rough_bumps(layout: MazeLayout) -> list[np.ndarray]:
     return []
   rw = layout.rough
   rng = np.random.default_rng(rw.seed)
-  obstacles = _obstacle_polys(layout)
-  arena = _rect_poly(0, 0, *layout.arena)
+  obstacles = obstacle_polys(layout)
+  arena = rect_poly(0, 0, *layout.arena)
   # spatial hashes (exact: only polygons whose AABBs are apart are skipped, and those the SAT test
   # also finds apart): obstacles can be large (coarse cells), bumps are small (cells of a bump's size)
   obstacle_grid = _PolyGrid(max(max(layout.arena) / 128, rw.length + rw.depth))
@@ -460,7 +460,7 @@ def layout_to_mjcf(layout: MazeLayout, source: str = "") -> str:
     '    <material name="floor" texture="grid" texrepeat="10 10" reflectance="0"/>',
   ]
   for i, t in enumerate(layout.tris):
-    p = _ccw(np.array(t, dtype=np.float64).reshape(3, 2)) - [cx, cy]
+    p = ccw(np.array(t, dtype=np.float64).reshape(3, 2)) - [cx, cy]
     verts = [(*q, 0.0) for q in p] + [(*q, layout.wall_height) for q in p]
     lines.append(f'    <mesh name="tri_{i}" vertex="{_fmt(*np.array(verts).ravel())}"/>')
   lines += [
@@ -473,15 +473,15 @@ def layout_to_mjcf(layout: MazeLayout, source: str = "") -> str:
     f'    <geom name="floor" type="plane" size="{_fmt(cx + 1, cy + 1, 0.1)}" material="floor" contype="0" conaffinity="0" group="2"/>',
   ]
   border = {
-    "border_south": _rect_poly(0, 0, w, b),
-    "border_north": _rect_poly(0, h - b, w, b),
-    "border_west": _rect_poly(0, b, b, h - 2 * b),
-    "border_east": _rect_poly(w - b, b, b, h - 2 * b),
+    "border_south": rect_poly(0, 0, w, b),
+    "border_north": rect_poly(0, h - b, w, b),
+    "border_west": rect_poly(0, b, b, h - 2 * b),
+    "border_east": rect_poly(w - b, b, b, h - 2 * b),
   }
   for name, poly in border.items():
     lines.append(_box_geom(name, poly, cx, cy, hz))
   for i, r in enumerate(layout.rects):
-    lines.append(_box_geom(f"rect_{i}", _rect_poly(*r), cx, cy, hz))
+    lines.append(_box_geom(f"rect_{i}", rect_poly(*r), cx, cy, hz))
   for i in range(len(layout.tris)):
     lines.append(f'    <geom name="tri_{i}" class="wall" type="mesh" mesh="tri_{i}"/>')
   for i, (x, y, r) in enumerate(layout.circles):

@@ -39,8 +39,8 @@ import numpy as np
 import torch
 import warp as wp
 
-from aslam.lidar.lidar import LidarConfig, _reading, beam_ray, hash_seed
-from aslam.scenes.maze import MazeLayout, _ccw, _rect_poly, rough_bumps
+from aslam.lidar.lidar import LidarConfig, beam_ray, hash_seed, lidar_reading
+from aslam.scenes.maze import MazeLayout, ccw, rect_poly, rough_bumps
 from aslam.scenes.procedural import TRI_PROTOTYPES, ProceduralConfig, heldout_specs, match_prototype, train_specs
 from aslam.scenes.registry import RobotIndex, compose_scene
 
@@ -159,9 +159,9 @@ def _obstacles_2d(layout: MazeLayout, ox: float, oy: float) -> tuple[list[np.nda
   """Convex polygons (world frame) and circles (n, 3) of a layout."""
   w, h = layout.arena
   b = layout.border
-  polys = [_rect_poly(0, 0, w, b), _rect_poly(0, h - b, w, b), _rect_poly(0, b, b, h - 2 * b), _rect_poly(w - b, b, b, h - 2 * b)]
-  polys += [_rect_poly(*r) for r in layout.rects] + rough_bumps(layout)
-  polys += [_ccw(np.asarray(t, dtype=np.float64).reshape(3, 2)) for t in layout.tris]
+  polys = [rect_poly(0, 0, w, b), rect_poly(0, h - b, w, b), rect_poly(0, b, b, h - 2 * b), rect_poly(w - b, b, b, h - 2 * b)]
+  polys += [rect_poly(*r) for r in layout.rects] + rough_bumps(layout)
+  polys += [ccw(np.asarray(t, dtype=np.float64).reshape(3, 2)) for t in layout.tris]
   polys = [p - [ox, oy] for p in polys]
   circ = np.asarray([(x - ox, y - oy, r) for x, y, r in layout.circles], dtype=np.float64).reshape(-1, 3)
   return polys, circ
@@ -227,8 +227,8 @@ def build_bank(layouts: list[MazeLayout], difficulty: list[float], min_caps: dic
   for L in layouts:
     ox, oy = L.arena[0] / 2, L.arena[1] / 2
     w, h, b = L.arena[0], L.arena[1], L.border
-    polys = [_rect_poly(0, 0, w, b), _rect_poly(0, h - b, w, b), _rect_poly(0, b, b, h - 2 * b), _rect_poly(w - b, b, b, h - 2 * b)]
-    polys += [_rect_poly(*r) for r in L.rects] + rough_bumps(L)
+    polys = [rect_poly(0, 0, w, b), rect_poly(0, h - b, w, b), rect_poly(0, b, b, h - 2 * b), rect_poly(w - b, b, b, h - 2 * b)]
+    polys += [rect_poly(*r) for r in L.rects] + rough_bumps(L)
     boxes.append([_box_record(p - [ox, oy]) for p in polys])
     cyls.append([((x - ox, y - oy, 0.0), (x - ox, y - oy, r, 0.0, 0.0, 0.0)) for x, y, r in L.circles])
     per = {p: [] for p in PROTOS}
@@ -711,7 +711,7 @@ def _scan_pool(
     d = best
   true_out[w, b] = d
   rng = wp.rand_init(hash_seed(seed, w), counter_in[w] * angles.shape[1] + b)
-  ranges_out[w, b] = _reading(hit, d, rng, noise_sd, resolution, rmin, rmax)
+  ranges_out[w, b] = lidar_reading(hit, d, rng, noise_sd, resolution, rmin, rmax)
 
 
 @wp.kernel

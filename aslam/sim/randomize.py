@@ -33,7 +33,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 import warp as wp
 
-from aslam.lidar.lidar import _reading, hash_seed
+from aslam.lidar.lidar import hash_seed, lidar_reading
 
 __all__ = ["RandomizationConfig", "Randomizer", "LIMITS"]
 
@@ -227,7 +227,7 @@ def _lidar_kernel(
   d = true_in[w, b]
   nb = true_in.shape[1]
   rng = wp.rand_init(hash_seed(seed ^ 0x68E31DA4, w), counter_in[w] * nb + b)
-  r = _reading(d >= 0.0, d, rng, param_in[w, 0], resolution, rmin, rmax)
+  r = lidar_reading(d >= 0.0, d, rng, param_in[w, 0], resolution, rmin, rmax)
   u = wp.randf(rng)
   if u < param_in[w, 1]:
     r = rmax

@@ -53,28 +53,14 @@ def _memory(dev: torch.device) -> dict[str, float]:
   return out
 
 
-def soak_mode(
-  mode: Literal["random", "fullspeed"],
-  num_envs: int,
-  steps: int,
-  check_every: int,
-  scene: str,
-  slam: Literal["warp", "toy"],
-  device: str,
-  seed: int,
-  graph: bool = True,
-  log=print,
-) -> dict[str, Any]:
-  """One soak run (see the module docstring); returns its record."""
-  from aslam.env import ActiveSlamEnv, EnvConfig
-  from aslam.env.graph import GraphedEnvStep
-  from aslam.sim import SimConfig
+def soak_mode(mode: Literal["random", "fullspeed"], stepper, steps: int, check_every: int, seed: int, log=print) -> dict[str, Any]:
+  """One soak run (see the module docstring) through ``stepper`` (an ``aslam.env.graph.GraphedEnvStep``;
+  all envs are reset first); returns its record."""
   from aslam.sim.sim import SimOverflowError
 
-  cfg = EnvConfig(sim=SimConfig(scene=scene, num_envs=num_envs, device=device, seed=seed), slam=slam)
-  env = ActiveSlamEnv(cfg)
-  dev = env.device
-  stepper = GraphedEnvStep(env, capture=graph)
+  env = stepper.env
+  env.reset()
+  num_envs, dev = env.num_envs, env.device
   gen = torch.Generator(device=dev)
   gen.manual_seed(seed)
   actions = torch.empty(num_envs, 2, device=dev)
@@ -140,8 +126,8 @@ def soak_mode(
     "num_envs": num_envs,
     "steps": steps,
     "env_steps": num_envs * steps,
-    "scene": scene,
-    "slam": slam,
+    "scene": env.cfg.sim.scene,
+    "slam": env.cfg.slam,
     "device": str(dev),
     "graph": stepper.graph is not None,
     "capture_error": stepper.capture_error,
@@ -156,10 +142,6 @@ def soak_mode(
     "memory_peak_mb": peak,
     "memory_samples": samples,
   }
-  if hasattr(env, "close"):
-    env.close()
-  if dev.type == "cuda":
-    torch.cuda.empty_cache()
   return rec
 
 
@@ -215,12 +197,24 @@ def soak(
   check_writable(out, "--out", is_file=True)
   dev = device or default_device()
   print(f"aslam soak: {num_envs} envs x {steps} steps per mode {list(modes)} in {scene} (slam {slam}) on {dev}, check every {check_every} steps")
+  from aslam.env import ActiveSlamEnv, EnvConfig
+  from aslam.env.graph import GraphedEnvStep
+  from aslam.sim import SimConfig
+
+  t0 = time.perf_counter()
+  env = ActiveSlamEnv(EnvConfig(sim=SimConfig(scene=scene, num_envs=num_envs, device=dev, seed=seed), slam=slam))
+  stepper = GraphedEnvStep(env, capture=graph)
+  print(f"  env built in {time.perf_counter() - t0:.1f} s", flush=True)
   records = []
-  for mode in modes:
-    r = soak_mode(mode, num_envs, steps, check_every, scene, slam, dev, seed, graph=graph)
-    records.append(r)
+  try:
+    for k, mode in enumerate(modes):
+      records.append(soak_mode(mode, stepper, steps, check_every, seed + k))
+  finally:
+    if hasattr(env, "close"):
+      env.close()
+  for r in records:
     print(
-      f"  {mode}: {r['env_steps']:,} env-steps in {r['wall_s']:.1f} s ({r['env_steps_per_s']:,.0f} env-steps/s after warm-up), "
+      f"  {r['mode']}: {r['env_steps']:,} env-steps in {r['wall_s']:.1f} s ({r['env_steps_per_s']:,.0f} env-steps/s after warm-up), "
       f"{r['episodes_ended']:,} episodes ended, non-finite {r['nonfinite']}, {len(r['overflows'])} overflows, "
       f"max contacts in a substep {r['max_contacts_in_a_substep']}, graph {r['graph']}",
       flush=True,

@@ -28,18 +28,18 @@ def test_soak_clean_run_writes_report(tmp_path: Path, capsys):
 def test_soak_reports_nan_and_overflow(tmp_path: Path, monkeypatch, capsys):
   from aslam.env import ActiveSlamEnv
 
-  orig = ActiveSlamEnv.step
+  orig = ActiveSlamEnv._step_rest  # what GraphedEnvStep runs after the sim (the captured part on CUDA)
   calls = {"n": 0}
 
-  def bad_step(self, actions, check_sim=True):
-    out = orig(self, actions, check_sim)
+  def bad_step(self, *args, **kwargs):
+    out = orig(self, *args, **kwargs)
     calls["n"] += 1
     if calls["n"] == 25:
       self.u[1] = float("nan")  # a NaN in U (the next observation carries it too)
       self.sim._overflow.assign(np.array([1, 999, 0, 0], dtype=np.int32))  # a contact buffer overflow
     return out
 
-  monkeypatch.setattr(ActiveSlamEnv, "step", bad_step)
+  monkeypatch.setattr(ActiveSlamEnv, "_step_rest", bad_step)
   out = tmp_path / "soak.json"
   with pytest.raises(SystemExit) as e:
     main(

@@ -24,6 +24,10 @@ BUILTIN_SCENES = ("env1", "env2", "env3", "warehouse")
 ROBOT_PREFIX = "robot/"
 GROUND_TOP = 0.01
 """Geoms whose top is at most this high (m) are ground: no contacts with the robot (its wheels rest at z = 0)."""
+GROUND_DEPTH = 1.0
+"""... and at least this deep (m): a geom whose top lies further below is no floor but something
+parked out of reach (the per-world layout pool parks unused geoms 100 m down); it keeps its
+contacts and, like every geom below the ground, is no obstacle for the spawn region or the limits."""
 
 
 class SceneError(ValueError):
@@ -167,7 +171,7 @@ def _check_static(model: mujoco.MjModel, robot_body: int, path: Path) -> None:
 
 def ground_geoms(model: mujoco.MjModel, robot_body: int, neutralize: bool = False) -> list[int]:
   """The scene's ground geoms: planes whose normal points up (within 8 deg) at z <= GROUND_TOP and geoms
-  whose world bounding box tops out at or below GROUND_TOP. With ``neutralize`` their contype and
+  whose world bounding box tops out between -GROUND_DEPTH and GROUND_TOP. With ``neutralize`` their contype and
   conaffinity are set to 0 in ``model`` (a floor written with MuJoCo's defaults would otherwise
   touch the robot's wheels on every step). Returns their ids."""
   data = mujoco.MjData(model)
@@ -178,10 +182,9 @@ def ground_geoms(model: mujoco.MjModel, robot_body: int, neutralize: bool = Fals
       continue
     xmat = data.geom_xmat[g].reshape(3, 3)
     if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_PLANE:
-      ground = xmat[2, 2] > 0.99 and data.geom_xpos[g, 2] <= GROUND_TOP
+      ground = xmat[2, 2] > 0.99 and -GROUND_DEPTH <= data.geom_xpos[g, 2] <= GROUND_TOP
     else:
-      top = data.geom_xpos[g, 2] + np.abs(xmat[2]) @ model.geom_aabb[g, 3:] + (xmat[2] @ model.geom_aabb[g, :3])
-      ground = top <= GROUND_TOP
+      ground = -GROUND_DEPTH <= _geom_top(model, data, g) <= GROUND_TOP
     if ground:
       out.append(g)
       if neutralize:
@@ -219,16 +222,21 @@ def robot_index(model: mujoco.MjModel) -> RobotIndex:
   )
 
 
+def _geom_top(model: mujoco.MjModel, data: mujoco.MjData, g: int) -> float:
+  """World z of the top of geom ``g``'s bounding box."""
+  xmat = data.geom_xmat[g].reshape(3, 3)
+  return float(data.geom_xpos[g, 2] + np.abs(xmat[2]) @ model.geom_aabb[g, 3:] + xmat[2] @ model.geom_aabb[g, :3])
+
+
 def obstacle_extent(model: mujoco.MjModel, robot_body: int = -1) -> np.ndarray | None:
   """[x_min, y_min, x_max, y_max] of the world-axis-aligned bounding box of the scene's static
-  geoms, the robot's (``robot_body``), planes and the ground (``ground_geoms``) left out; None
-  when there is nothing or it has no area."""
+  geoms that rise above the ground (top > GROUND_TOP), the robot's (``robot_body``) and planes
+  left out; None when there is nothing or it has no area."""
   data = mujoco.MjData(model)
   mujoco.mj_kinematics(model, data)
-  ground = set(ground_geoms(model, robot_body))
   lo, hi = np.full(2, np.inf), np.full(2, -np.inf)
   for g in range(model.ngeom):
-    if model.geom_bodyid[g] == robot_body or g in ground or model.geom_type[g] == mujoco.mjtGeom.mjGEOM_PLANE:
+    if model.geom_bodyid[g] == robot_body or model.geom_type[g] == mujoco.mjtGeom.mjGEOM_PLANE or _geom_top(model, data, g) <= GROUND_TOP:
       continue
     rot = data.geom_xmat[g].reshape(3, 3)
     c = data.geom_xpos[g] + rot @ model.geom_aabb[g, :3]

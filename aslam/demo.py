@@ -62,7 +62,8 @@ def demo(
 
   from aslam.agents import make_agent
   from aslam.eval.figures import plot_side_by_side
-  from aslam.eval.raster import RasterConfig, scene_raster
+  from aslam.eval.procedural import scene_segments
+  from aslam.eval.raster import RasterConfig
   from aslam.eval.run import EvalOptions, evaluate_scene
   from aslam.warp_util import default_device
 
@@ -78,7 +79,7 @@ def demo(
     r = evaluate_scene(a, scene, opts, starts=starts, log=lambda s: None)
     starts = r.starts  # the baseline starts where the policy did
     results.append(r)
-  segments = scene_raster(scene, RasterConfig()).segments
+  segments = scene_segments(scene, RasterConfig())  # procedural scenes: world 0's layout
   name = Path(scene).stem
   title = f"{name}: {results[0].agent} beside {results[1].agent}, same start, {steps} steps ({steps * 0.1:.0f} s) on {dev}"
   png = plot_side_by_side(Path(out) / "demo.png", results, segments, title=title)

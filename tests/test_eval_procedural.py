@@ -74,3 +74,10 @@ def test_procedural_starts_come_from_each_worlds_layout():
   assert env.sim.layouts.layout.tolist() == [0, 1, 2]
   for i in range(3):
     assert np.isclose(env.sim.layouts.bank.spawn[i], starts[i]).all(1).any()
+
+
+def test_scene_segments_of_a_procedural_scene_are_world_0s(tmp_path):
+  from aslam.eval.procedural import scene_segments
+
+  cfg = RasterConfig(cache_dir=str(tmp_path / "raster"))
+  np.testing.assert_array_equal(scene_segments("procedural:test:1", cfg), layout_raster(heldout_layouts(1)[0], cfg).segments)

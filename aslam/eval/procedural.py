@@ -89,6 +89,16 @@ def procedural_rasters(layouts: list[MazeLayout], cfg: RasterConfig = _RASTER) -
   return PerWorldRaster(free=free, origin=(x0, y0), resolution=res, z=rs[0].z, names=[L.name for L in layouts], segments=rs[0].segments)
 
 
+def scene_segments(scene: str, cfg: RasterConfig = _RASTER) -> np.ndarray:
+  """Wall outline segments for figures: the scene's raster outlines, or for a procedural scene those of
+  its first layout (world 0)."""
+  from aslam.sim.layouts import LayoutPoolConfig, bank_from_scene, is_procedural
+
+  if is_procedural(scene):
+    return layout_raster(bank_from_scene(scene, LayoutPoolConfig()).layouts[0], cfg).segments
+  return scene_raster(scene, cfg).segments
+
+
 def procedural_starts(env, seed: int) -> np.ndarray:
   """Shows layout i % L in world i (next reset) and returns (N, 3) starts from each layout's own pool."""
   lay = env.sim.layouts

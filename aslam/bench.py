@@ -132,47 +132,6 @@ def bench_slam(sizes, scene: str, device: str, reps: int, variants=("anchor",), 
   return rows
 
 
-def slam_accuracy(scene: str, device: str, n: int = 64, steps: int = 600, seed: int = 0, slam_cfg=None) -> dict:
-  """ATE of the Warp SLAM (``slam_cfg``, default SlamConfig()) and Pearson corr(position error, U
-  shifted by the best lag) under ``aslam.agents.WanderAgent``: an ``ActiveSlamEnv`` driven by
-  ``aslam.agents.drive`` (no auto-reset; an env that touches an obstacle stands still and is left out)."""
-  from aslam.agents import WanderAgent, drive
-  from aslam.env import ActiveSlamEnv, EnvConfig
-  from aslam.metrics import lagged_correlation, rmse
-  from aslam.sim import SimConfig
-  from aslam.slam import SlamConfig
-  from aslam.uncertainty import u_fixed
-
-  sim = SimConfig(scene=scene, num_envs=n, device=device, seed=seed, spawn_margin=0.3)
-  env = ActiveSlamEnv(EnvConfig(sim=sim, slam="warp", warp_slam=slam_cfg or SlamConfig(), auto_reset=False, episode_length=steps + 1))
-  errs, us, cols = [], [], []
-
-  def record(t: int, active: torch.Tensor) -> None:
-    errs.append((env.est_pose[:, :2] - env.true_pose[:, :2]).norm(dim=1))
-    us.append(u_fixed(env.est_cov))
-    cols.append(env.sim.collided.clone())
-
-  drive(env, WanderAgent(), steps, record, check_every=0)
-  err = torch.stack(errs).cpu().numpy()  # (T, N)
-  u = torch.stack(us).cpu().numpy()
-  collided = torch.stack(cols).cpu().numpy().any(0)
-  keep = ~collided
-  if keep.any():
-    ate = rmse(err[:, keep])
-    best_lag, best_r = lagged_correlation(err[:, keep], u[:, keep])
-  else:  # every robot touched an obstacle
-    ate, best_lag, best_r = float("nan"), 0, float("nan")
-  return {
-    "scene": scene,
-    "envs": int(keep.sum()),
-    "steps": steps,
-    "ate_rmse_m": ate,
-    "best_lag": best_lag,
-    "pearson": best_r,
-    "mean_u": float(u.mean()),
-  }
-
-
 def bench(
   what: Literal["sim", "slam", "accuracy", "learner", "scaling", "floor", "all", "none"] = "all",
   sizes: tuple[int, ...] | None = None,

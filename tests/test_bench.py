@@ -108,24 +108,6 @@ def test_floor_costs_follow_the_config():
 
 
 @pytest.mark.slow
-def test_slam_accuracy_drives_the_env_with_the_wander_agent(monkeypatch):
-  """bench.slam_accuracy goes through ActiveSlamEnv + aslam.agents.drive (one rollout path)."""
-  import aslam.agents as A
-  from aslam.bench import slam_accuracy
-
-  calls = []
-  real = A.drive
-  monkeypatch.setattr(
-    A, "drive", lambda env, agent, steps, *a, **k: calls.append((type(env).__name__, agent.name)) or real(env, agent, steps, *a, **k)
-  )
-  r = slam_accuracy("env1", "cpu", n=2, steps=40)
-  assert calls == [("ActiveSlamEnv", "wander")]
-  assert r["steps"] == 40 and 0 <= r["envs"] <= 2 and 0 <= r["best_lag"] <= 50
-  if r["envs"]:
-    assert 0.0 <= r["ate_rmse_m"] < 0.5 and 0.0 <= r["mean_u"] <= 1.0
-
-
-@pytest.mark.slow
 def test_scaling_stops_cleanly_after_a_failing_size():
   """A size whose process fails (here: no such scene) ends the sweep with a reason; larger sizes are not tried."""
   from aslam.perf.scaling import bench_scaling, format_scaling

@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 
 import pytest
+import pytest
 import torch
 
 from aslam.env import ActiveSlamEnv, EnvConfig
@@ -67,3 +68,12 @@ def test_graphed_step_equals_eager_through_resets():
   assert set(after) >= set(before)
   rebound = [k for k, t in before.items() if after[k] is not t and k not in ("env._obs",)]
   assert not rebound, f"rebound by a step (a replayed CUDA graph would read stale storage): {rebound}"
+
+
+@pytest.mark.slow
+def test_graphcheck_runs_on_the_cpu():
+  """The on-card check of perf.sh (aslam.perf.graphcheck) runs; on the CPU both sides are eager and equal."""
+  from aslam.perf.graphcheck import check_env
+
+  r = check_env(n=2, steps=3, device="cpu")
+  assert r["ok"] and r["episode_ends"] == 0 and max(r["max_abs_diff"].values()) == 0.0

@@ -11,7 +11,6 @@ from __future__ import annotations
 import math
 
 import pytest
-import pytest
 import torch
 
 from aslam.env import ActiveSlamEnv, EnvConfig

@@ -309,3 +309,22 @@ def test_world_segments_outline_the_worlds_layout(simple_file):
   segs = sim.layouts.world_segments(1)  # 'things': 8 x 5 arena, a box, a column, a triangle
   assert segs.shape[1] == 4 and len(segs) == 4 * 4 + 4 + 3 + 32
   assert np.isclose(np.abs(segs[:, [0, 2]]).max(), 4.0) and np.isclose(np.abs(segs[:, [1, 3]]).max(), 2.5)
+
+
+@pytest.mark.slow
+def test_bank_does_not_depend_on_the_worker_count():
+  from aslam.sim.layouts import bank_from_scene, spawn_pools
+
+  cfg = LayoutPoolConfig()
+  one = bank_from_scene("procedural:train:64", dataclasses_replace(cfg, workers=1))
+  two = bank_from_scene("procedural:train:64", dataclasses_replace(cfg, workers=2))
+  assert one.names == two.names and np.array_equal(one.rec, two.rec) and np.array_equal(one.count, two.count)
+  a = spawn_pools(one.layouts[:8], 8, 0.35, MOUNT, seed=1, workers=1)
+  b = spawn_pools(one.layouts[:8], 8, 0.35, MOUNT, seed=1, workers=2)
+  np.testing.assert_array_equal(a, b)
+
+
+def dataclasses_replace(cfg, **kw):
+  import dataclasses
+
+  return dataclasses.replace(cfg, **kw)

@@ -86,6 +86,9 @@ class LayoutPoolConfig:
   """A layout file (the paper_mazes.json schema, e.g. from ``aslam procgen``) whose scenes make the
   bank instead of generated ones, in file order; a scene's ``difficulty`` key (default 0) orders
   the curriculum. Triangles must be copies of TRI_PROTOTYPES."""
+  workers: int = 0
+  """Processes that generate the bank's layouts and spawn pools (results do not depend on it); 0: one per
+  CPU core up to 16 for banks of 64 layouts or more, else 1."""
   redraw: Literal["random", "cycle"] = "random"
   """How a reset picks the world's next layout: 'random' (uniform over the curriculum window of the
   bank) or 'cycle' (world i starts with layout i mod L and steps by N)."""
@@ -276,13 +279,39 @@ def build_bank(layouts: list[MazeLayout], difficulty: list[float], min_caps: dic
   )
 
 
-def spawn_pools(layouts: list[MazeLayout], count: int, clearance_m: float, lidar_mount, seed: int = 0) -> np.ndarray:
+def spawn_pools(layouts: list[MazeLayout], count: int, clearance_m: float, lidar_mount, seed: int = 0, workers: int = 0) -> np.ndarray:
   """(L, count, 3) spawn poses per layout (world frame): uniform over the spawn regions (default the
   interior), yaw uniform, kept when the lidar centre is at least ``clearance_m`` from every obstacle."""
   if count < 1:
     raise ValueError(f"spawn_per_layout must be >= 1, got {count}")
-  rng = np.random.default_rng([int(seed), 0x5A17])
-  return np.stack([_spawn_pool(L, count, clearance_m, rng, tuple(lidar_mount[:2])) for L in layouts])
+  jobs = [(L, count, clearance_m, int(seed), i, tuple(float(v) for v in lidar_mount[:2])) for i, L in enumerate(layouts)]
+  return np.stack(parallel_map(_spawn_job, jobs, workers))
+
+
+def _spawn_job(job) -> np.ndarray:
+  L, count, clearance_m, seed, i, mount = job
+  return _spawn_pool(L, count, clearance_m, np.random.default_rng([seed, 0x5A17, i]), mount)
+
+
+def _build_job(job) -> MazeLayout:
+  spec, gen = job
+  return spec.build(gen)
+
+
+def parallel_map(fn, items: list, workers: int = 0) -> list:
+  """``[fn(x) for x in items]``, in ``workers`` processes (0: one per core up to 16 when there are at least
+  64 items); the order and the results are those of the serial loop."""
+  import os
+
+  if workers <= 0:
+    workers = min(os.cpu_count() or 1, 16) if len(items) >= 64 else 1
+  if workers <= 1:
+    return [fn(x) for x in items]
+  import multiprocessing
+  from concurrent.futures import ProcessPoolExecutor
+
+  with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as ex:
+    return list(ex.map(fn, items, chunksize=max(1, len(items) // (4 * workers))))
 
 
 def _spawn_pool(layout: MazeLayout, count: int, clearance_m: float, rng: np.random.Generator, lidar_xy=(-0.032, 0.0)) -> np.ndarray:
@@ -323,7 +352,7 @@ def bank_from_scene(scene: str, cfg: LayoutPoolConfig) -> LayoutBank:
     return build_bank([layouts[i] for i in order], [diff[i] for i in order])
   split, count, start = parse_procedural(scene, cfg)
   specs = heldout_specs(count, start) if split == "test" else train_specs(count, start, cfg.difficulty)
-  layouts = [sp.build(cfg.generator) for sp in specs]
+  layouts = parallel_map(_build_job, [(sp, cfg.generator) for sp in specs], cfg.workers)
   return build_bank(layouts, [sp.difficulty for sp in specs])
 
 

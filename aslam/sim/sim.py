@@ -163,7 +163,9 @@ class BatchSim(GraphRunner):
     bank = L.bank_from_scene(cfg.scene, cfg.layouts)
     self.mjm, self.robot, slot_geom, off_pos, off_rot = L.compose_pool_scene(bank, **physics)
     clearance = max(cfg.layouts.clearance, L.footprint_radius(self.mjm, self.robot) + cfg.spawn_margin)
-    bank.spawn = L.spawn_pools(bank.layouts, cfg.layouts.spawn_per_layout, clearance, self.robot.lidar_pos, seed=cfg.seed)
+    bank.spawn = L.spawn_pools(
+      bank.layouts, cfg.layouts.spawn_per_layout, clearance, self.robot.lidar_pos, seed=cfg.seed, workers=cfg.layouts.workers
+    )
     self.spawn_poses_np = bank.spawn[0]
     return bank, (slot_geom, off_pos, off_rot)
 

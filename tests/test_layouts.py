@@ -328,3 +328,42 @@ def dataclasses_replace(cfg, **kw):
   import dataclasses
 
   return dataclasses.replace(cfg, **kw)
+
+
+def test_mjwarp_sees_the_column_and_triangle_where_the_pool_lidar_does(simple_file):
+  """MJWarp's own ray cast on the per-world model fields (mesh prism pose with MuJoCo's mesh frame
+  offset, cylinder, box) agrees with the pool lidar in the layout with all three kinds."""
+  a = _simple_sim(simple_file)
+  b = _simple_sim(simple_file, lidar=LidarConfig(backend="mjwarp", mjwarp_bvh=False))
+  rng = np.random.default_rng(4)
+  hits = 0
+  for _ in range(4):
+    p = torch.tensor([[0.0, 0.0, 0.0], [rng.uniform(-1.5, 0.5), rng.uniform(-1.8, -0.8), rng.uniform(0.5, 2.6)]], dtype=torch.float32)
+    a.reset(torch.arange(2), p)
+    b.reset(torch.arange(2), p)
+    np.testing.assert_allclose(a.true_dist.numpy(), b.true_dist.numpy(), atol=1e-4)
+    # beams of world 1 that end on the triangle (world corners (-0.5, 1.1), (-0.5, 2.1), (-1.1, 1.1))
+    x, y, th = p[1].numpy().astype(float)
+    o = np.array([x + math.cos(th) * MOUNT[0], y + math.sin(th) * MOUNT[0]])
+    d = a.true_dist.numpy()[1]
+    ang = th + a.lidar.angles_np
+    end = o + d[:, None] * np.stack([np.cos(ang), np.sin(ang)], 1)
+    tri = np.array([[-0.5, 1.1], [-0.5, 2.1], [-1.1, 1.1]])
+    on = np.zeros(len(end), dtype=bool)
+    for i in range(3):
+      q0, e = tri[i], tri[(i + 1) % 3] - tri[i]
+      s_ = np.clip(((end - q0) @ e) / (e @ e), 0, 1)
+      on |= np.linalg.norm(end - (q0 + s_[:, None] * e), axis=1) < 1e-3
+    hits += int((on & (d > 0)).sum())
+  assert hits >= 5
+
+
+def test_robot_stops_at_a_triangle_of_its_own_world(simple_file):
+  sim = _simple_sim(simple_file)
+  sim.reset(torch.arange(2), torch.tensor([[-0.8, 0.4, math.pi / 2], [-0.8, 0.4, math.pi / 2]]))
+  hit = np.zeros(2, dtype=bool)
+  for _ in range(30):
+    sim.step(0.3, 0.0)
+    hit |= sim.collided.numpy() > 0
+  assert hit.tolist() == [False, True]
+  assert 0.9 < float(sim.pose[1, 1]) < 1.1 and float(sim.pose[0, 1]) > 1.2  # stopped at the edge y = 1.1

@@ -32,6 +32,7 @@ __all__ = [
   "episode_end",
   "rmse",
   "ate_rmse",
+  "lag_correlation",
   "lagged_correlation",
   "explored_fraction",
   "trace_beams",
@@ -76,17 +77,27 @@ def ate_rmse(gt: np.ndarray, est: np.ndarray) -> float:
   return rmse(np.linalg.norm(gt[..., :2] - est[..., :2], axis=-1))
 
 
-def lagged_correlation(err: np.ndarray, u: np.ndarray, max_lag: int = 50) -> tuple[int, float]:
-  """Lag L >= 0 maximizing the Pearson correlation of err[t] with u[t + L] (U lags the error),
-  pooled over envs; returns (L, r)."""
-  best = (0, -1.0)
-  for lag in range(0, min(max_lag, len(err) - 2) + 1):  # at least two samples per lag
-    a = err[: len(err) - lag].ravel()
-    b = u[lag:].ravel()
-    if a.std() < 1e-12 or b.std() < 1e-12:
-      continue
-    r = float(np.corrcoef(a, b)[0, 1])
-    if r > best[1]:
+def lag_correlation(err: np.ndarray, u: np.ndarray, lag: int, alive: np.ndarray | None = None) -> float:
+  """Pearson corr(err[t], u[t + lag]) of (T, ...) arrays pooled over runs, over the pairs where
+  ``alive[t + lag]`` (all pairs when None; a run never comes back to life); NaN with fewer than 3
+  pairs or a constant side."""
+  a, b = np.asarray(err)[: len(err) - lag], np.asarray(u)[lag:]
+  if alive is not None:
+    m = np.asarray(alive)[lag:]
+    a, b = a[m], b[m]
+  a, b = a.ravel(), b.ravel()
+  if len(a) < 3 or a.std() < 1e-12 or b.std() < 1e-12:
+    return float("nan")
+  return float(np.corrcoef(a, b)[0, 1])
+
+
+def lagged_correlation(err: np.ndarray, u: np.ndarray, max_lag: int = 50, alive: np.ndarray | None = None) -> tuple[int, float]:
+  """(L, r): the lag L in 0..max_lag maximizing ``lag_correlation`` (U lags the error), pooled over
+  runs; (0, NaN) when no lag has a defined correlation."""
+  best = (0, float("nan"))
+  for lag in range(0, min(max_lag, len(err) - 3) + 1):
+    r = lag_correlation(err, u, lag, alive)
+    if np.isfinite(r) and not r <= best[1]:
       best = (lag, r)
   return best
 

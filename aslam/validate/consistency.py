@@ -269,23 +269,11 @@ def episode_u(cov: np.ndarray, decay: float = 0.01) -> np.ndarray:
 
 def masked_lagged_correlation(err: np.ndarray, u: np.ndarray, alive: np.ndarray, max_lag: int = 50) -> tuple[float, int, float]:
   """Pearson corr(err[t], u[t + L]) over (T, N) arrays, pooled over runs, pairs where alive[t + L]
-  (alive is monotone: a run never comes back). Returns (r at lag 0, best lag, r at the best lag)."""
+  (``aslam.metrics.lag_correlation``). Returns (r at lag 0, best lag, r at the best lag)."""
+  from aslam.metrics import lag_correlation, lagged_correlation
 
-  def r_at(lag: int) -> float:
-    m = alive[lag:]
-    a = err[: len(err) - lag][m]
-    b = u[lag:][m]
-    if len(a) < 3 or a.std() < 1e-12 or b.std() < 1e-12:
-      return float("nan")
-    return float(np.corrcoef(a, b)[0, 1])
-
-  r0 = r_at(0)
-  best = (0, r0)
-  for lag in range(1, max_lag + 1):
-    r = r_at(lag)
-    if np.isfinite(r) and (not np.isfinite(best[1]) or r > best[1]):
-      best = (lag, r)
-  return r0, best[0], best[1]
+  lag, r = lagged_correlation(err, u, max_lag, alive)
+  return lag_correlation(err, u, 0, alive), lag, r
 
 
 def metrics(truth: np.ndarray, est: np.ndarray, cov: np.ndarray, alive: np.ndarray, ucfg: UncertaintyConfig | None = None, max_lag: int = 50) -> dict:

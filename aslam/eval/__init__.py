@@ -1,1 +1,2 @@
-"""Evaluation: ground-truth free-space raster, metrics, baseline agents, ``aslam eval`` and figures (docs/evaluation.md)."""
+"""Evaluation: ground-truth free-space raster, ``aslam eval`` and figures (docs/evaluation.md); the agents
+are ``aslam.agents``, the metrics ``aslam.metrics``."""

@@ -168,3 +168,19 @@ def test_corridor_target_with_the_map_variance_term():
   assert r["map"]["along_err_max_m"] <= 0.15, r
   assert r["map"]["along_sd_m"] >= r["map"]["along_err_m"], r
   assert r["spread"]["along_err_m"] > 1.0, r
+
+
+def test_metrics_series_reading_follows_a_shared_trend():
+  """Errors and covariances that rise and fall together give a high corr in the series reading;
+  shuffling the covariances across time destroys it."""
+  rng = np.random.default_rng(2)
+  t, n = 200, 4
+  truth = np.zeros((t + 1, n, 3))
+  scale = 0.02 + 0.015 * np.sin(2 * np.pi * np.arange(t + 1) / 80.0)
+  est = truth + np.stack([scale[:, None] * (1 + 0.1 * rng.normal(size=(t + 1, n))), np.zeros((t + 1, n)), np.zeros((t + 1, n))], -1)
+  cov = np.eye(3) * (scale**2)[:, None, None, None] * np.ones((1, n, 1, 1))
+  alive = np.ones((t + 1, n), dtype=bool)
+  m = C.metrics(truth, est, cov, alive)
+  assert m["corr_series_best"] > 0.8 and m["lag_series_best"] <= 2, m
+  shuffled = cov[np.r_[0, rng.permutation(np.arange(1, t + 1))]]
+  assert C.metrics(truth, est, shuffled, alive)["corr_series_best"] < 0.5

@@ -18,7 +18,9 @@ Protocol (docs/validation.md, "Covariance consistency"; pinned so numbers compar
   95 % band of chi-square(3), [0.216, 9.348]; Pearson corr(|p_est - p_true|_t, U_{t+L}) pooled over
   runs at lag L = 0 and at the best L in 0..``max_lag`` (U lags the error), once with the fixed
   normalization (``UncertaintyConfig`` as given, mode 'fixed') and once with the paper's per-episode
-  normalization (running minimum, decaying maximum of log det Sigma: mode 'episode').
+  normalization (running minimum, decaying maximum of log det Sigma: mode 'episode'); and, the other
+  reading of the paper's "corr(RMSE, U shifted)", the same for one time series: the RMSE over the
+  runs at step t against their mean (episode-normalized) U, over the steps where every run lives.
 - **Corridor** (``corridor``): a 30 m straight featureless corridor (``assets/mjcf/corridor.xml``,
   from ``assets/layouts/corridor.json``), robots start heading along it and drive straight at
   0.3 m/s; reported after 8 m of travel: the along-corridor error |x_est - x_true|, the covariance's
@@ -290,6 +292,16 @@ def metrics(truth: np.ndarray, est: np.ndarray, cov: np.ndarray, alive: np.ndarr
   u_ep = episode_u(cov, ucfg.decay)[1:]
   r0f, lagf, rf = masked_lagged_correlation(err, u_fix, al, max_lag)
   r0e, lage, re = masked_lagged_correlation(err, u_ep, al, max_lag)
+  # the other reading of the paper's "corr(RMSE, U shifted)": one time series, the RMSE over the
+  # runs alive at step t against their mean U (episode normalization), steps where all runs live
+  full = al.all(1)
+  if full.sum() > max_lag + 3:
+    cnt = np.maximum(al.sum(1), 1)
+    rmse_t = np.sqrt(np.where(al, err**2, 0.0).sum(1) / cnt)[full][:, None]
+    u_t = (np.where(al, u_ep, 0.0).sum(1) / cnt)[full][:, None]
+    r0s, lags, rs = masked_lagged_correlation(rmse_t, u_t, np.ones_like(rmse_t, dtype=bool), max_lag)
+  else:
+    r0s, lags, rs = float("nan"), 0, float("nan")
   lo, hi = NEES_BAND
   return {
     "runs": int(al.shape[1]),
@@ -305,6 +317,9 @@ def metrics(truth: np.ndarray, est: np.ndarray, cov: np.ndarray, alive: np.ndarr
     "corr_episode_lag0": r0e,
     "corr_episode_best": re,
     "lag_episode_best": lage,
+    "corr_series_lag0": r0s,
+    "corr_series_best": rs,
+    "lag_series_best": lags,
     "mean_u_fixed": float(u_fix[al].mean()) if al.any() else float("nan"),
   }
 
@@ -423,14 +438,15 @@ def _row_line(r: dict) -> str:
 def format_table(result: dict) -> str:
   """Markdown tables of ``consistency_table`` output."""
   lines = [
-    "| scene | driver | variant | runs | ATE (m) | NEES mean | NEES median | in 95 % band | corr fixed lag 0 | best (lag) | corr episode lag 0 | best (lag) | mean U |",
-    "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+    "| scene | driver | variant | runs | ATE (m) | NEES mean | NEES median | in 95 % band | corr fixed lag 0 | best (lag) | corr episode lag 0 | best (lag) | series lag 0 | best (lag) | mean U |",
+    "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
   ]
   for r in result["rows"]:
     lines.append(
       f"| {Path(r['scene']).stem} | {r['driver']} | {r['variant']} | {r['runs']} | {r['ate_m']:.4f} | {r['nees_mean']:.3g} | {r['nees_median']:.3g} | "
       f"{100 * r['nees_in_band']:.0f} % | {r['corr_fixed_lag0']:.2f} | {r['corr_fixed_best']:.2f} ({r['lag_fixed_best']}) | "
-      f"{r['corr_episode_lag0']:.2f} | {r['corr_episode_best']:.2f} ({r['lag_episode_best']}) | {r['mean_u_fixed']:.2f} |"
+      f"{r['corr_episode_lag0']:.2f} | {r['corr_episode_best']:.2f} ({r['lag_episode_best']}) | "
+      f"{r['corr_series_lag0']:.2f} | {r['corr_series_best']:.2f} ({r['lag_series_best']}) | {r['mean_u_fixed']:.2f} |"
     )
   if result.get("corridor"):
     lines += [

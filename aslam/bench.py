@@ -62,6 +62,7 @@ def _sim_variants() -> dict[str, dict]:
     "5 substeps, mesh lidar": {"substeps": 5},
     # a different procedural layout per world (256-layout training bank, difficulty 0..1), pool lidar
     "2 substeps, per-world layouts": {"substeps": 2, "scene": "procedural", "layouts": LayoutPoolConfig(count=256)},
+    "2 substeps, per-world layouts, grid lidar": {"substeps": 2, "scene": "procedural", "layouts": LayoutPoolConfig(count=256, lidar_grid=1.0)},
     "2 substeps, mesh lidar": {"substeps": 2},
     "5 substeps, mjwarp rays + bvh": {"substeps": 5, "lidar": LidarConfig(backend="mjwarp", mjwarp_bvh=True)},
     "5 substeps, mjwarp rays, no bvh": {"substeps": 5, "lidar": LidarConfig(backend="mjwarp", mjwarp_bvh=False)},
@@ -241,12 +242,13 @@ def bench(
   if what in ("sim", "all"):
     rows = bench_sim(sizes, scene, device, list(sim_variants), reps, repeats)
     _print_table(f"simulator ({scene}; per-world layout variants: procedural)", rows)
-    base, per = "2 substeps, mesh lidar", "2 substeps, per-world layouts"
-    for n in sizes:
-      a = [r for r in rows if r.n == n and r.variant == base and r.stage == "sim step"]
-      b = [r for r in rows if r.n == n and r.variant == per and r.stage == "sim step"]
-      if a and b:
-        print(f"per-world layouts / single scene ({scene}) sim-step throughput at N={n}: {b[0].steps_per_s / a[0].steps_per_s:.1%} (target >= 70 %)")
+    base = "2 substeps, mesh lidar"
+    for per in ("2 substeps, per-world layouts", "2 substeps, per-world layouts, grid lidar"):
+      for n in sizes:
+        a = [r for r in rows if r.n == n and r.variant == base and r.stage == "sim step"]
+        b = [r for r in rows if r.n == n and r.variant == per and r.stage == "sim step"]
+        if a and b:
+          print(f"{per} / single scene ({scene}) sim-step throughput at N={n}: {b[0].steps_per_s / a[0].steps_per_s:.1%} (target >= 70 %)")
     results["sim"] = [r.__dict__ for r in rows]
   if what in ("slam", "all"):
     rows = bench_slam(sizes, scene, device, reps, variants=slam_variants, repeats=repeats)

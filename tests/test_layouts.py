@@ -367,3 +367,21 @@ def test_robot_stops_at_a_triangle_of_its_own_world(simple_file):
     hit |= sim.collided.numpy() > 0
   assert hit.tolist() == [False, True]
   assert 0.9 < float(sim.pose[1, 1]) < 1.1 and float(sim.pose[0, 1]) > 1.2  # stopped at the edge y = 1.1
+
+
+def test_grid_lidar_reads_the_same_as_the_brute_force_lidar():
+  kw = dict(scene="procedural:train:12", num_envs=6, device="cpu", seed=5)
+  a = BatchSim(SimConfig(**kw, layouts=LayoutPoolConfig(spawn_per_layout=16)))
+  b = BatchSim(SimConfig(**kw, layouts=LayoutPoolConfig(spawn_per_layout=16, lidar_grid=1.0)))
+  assert b.layouts.grid is not None and b.layouts.grid.items.shape[0] == 12
+  for k in range(4):
+    if k:
+      a.reset(torch.tensor([1, 3, 4]))
+      b.reset(torch.tensor([1, 3, 4]))
+    assert torch.equal(a.layouts.layout, b.layouts.layout)
+    for _ in range(3):
+      a.step(0.3, 0.5)
+      b.step(0.3, 0.5)
+      torch.testing.assert_close(a.pose, b.pose)
+      np.testing.assert_array_equal(a.true_dist.numpy(), b.true_dist.numpy())
+      np.testing.assert_array_equal(a.ranges.numpy(), b.ranges.numpy())

@@ -86,6 +86,10 @@ class LayoutPoolConfig:
   """A layout file (the paper_mazes.json schema, e.g. from ``aslam procgen``) whose scenes make the
   bank instead of generated ones, in file order; a scene's ``difficulty`` key (default 0) orders
   the curriculum. Triangles must be copies of TRI_PROTOTYPES."""
+  lidar_grid: float = 0.0
+  """Cell size (m) of a per-layout uniform grid of primitive lists that the pool lidar walks along each
+  beam (testing only the primitives of the cells it crosses, stopping at the first cell that holds a
+  hit); 0: test every used primitive of the world (the default). Same readings either way (tested)."""
   workers: int = 0
   """Processes that generate the bank's layouts and spawn pools (results do not depend on it); 0: one per
   CPU core up to 16 for banks of 64 layouts or more, else 1."""
@@ -277,6 +281,58 @@ def build_bank(layouts: list[MazeLayout], difficulty: list[float], min_caps: dic
     wall_height=float(layouts[0].wall_height),
     half_extent=half,
   )
+
+
+@dataclass
+class PrimitiveGrid:
+  """Per-layout uniform grid of primitive (slot) lists over the bank's extent (``LayoutPoolConfig.lidar_grid``)."""
+
+  origin: tuple[float, float]
+  cell: float
+  dims: tuple[int, int]
+  """(nx, ny) cells."""
+  count: np.ndarray
+  """(L, nx * ny) slots listed per cell (cell index cy * nx + cx)."""
+  items: np.ndarray
+  """(L, nx * ny, M) slot ids."""
+
+
+def primitive_grid(bank: LayoutBank, cell: float) -> PrimitiveGrid:
+  """Lists, for every layout and cell, the used slots whose 2D bounding box overlaps the cell."""
+  if not cell > 0:
+    raise ValueError(f"lidar_grid cell size must be > 0, got {cell}")
+  ex, ey = bank.half_extent
+  ox, oy = -ex - cell, -ey - cell
+  nx, ny = int(math.ceil((2 * ex + 2 * cell) / cell)), int(math.ceil((2 * ey + 2 * cell) / cell))
+  kinds = np.repeat(bank.group_kind, bank.group_cap)
+  lists: list[list[list[int]]] = []
+  for i in range(len(bank.names)):
+    cells: list[list[int]] = [[] for _ in range(nx * ny)]
+    for k in np.nonzero(bank.used[i])[0]:
+      r = bank.rec[i, k]
+      if kinds[k] == KIND_BOX:
+        hx = abs(r[2]) * r[4] + abs(r[3]) * r[5]
+        hy = abs(r[3]) * r[4] + abs(r[2]) * r[5]
+        lo, hi = (r[0] - hx, r[1] - hy), (r[0] + hx, r[1] + hy)
+      elif kinds[k] == KIND_CYL:
+        lo, hi = (r[0] - r[2], r[1] - r[2]), (r[0] + r[2], r[1] + r[2])
+      else:
+        v = r.reshape(3, 2)
+        lo, hi = v.min(0), v.max(0)
+      c0 = max(0, int(math.floor((lo[0] - ox) / cell))), max(0, int(math.floor((lo[1] - oy) / cell)))
+      c1 = min(nx - 1, int(math.floor((hi[0] - ox) / cell))), min(ny - 1, int(math.floor((hi[1] - oy) / cell)))
+      for cy in range(c0[1], c1[1] + 1):
+        for cx in range(c0[0], c1[0] + 1):
+          cells[cy * nx + cx].append(int(k))
+    lists.append(cells)
+  m = max(1, max(len(c) for cells in lists for c in cells))
+  count = np.zeros((len(lists), nx * ny), dtype=np.int32)
+  items = np.zeros((len(lists), nx * ny, m), dtype=np.int32)
+  for i, cells in enumerate(lists):
+    for c, ks in enumerate(cells):
+      count[i, c] = len(ks)
+      items[i, c, : len(ks)] = ks
+  return PrimitiveGrid(origin=(ox, oy), cell=float(cell), dims=(nx, ny), count=count, items=items)
 
 
 def spawn_pools(layouts: list[MazeLayout], count: int, clearance_m: float, lidar_mount, seed: int = 0, workers: int = 0) -> np.ndarray:
@@ -524,6 +580,11 @@ class WorldLayouts:
     self._hi = torch.full((), float(nl), dtype=torch.float32, device=self.torch_device)
     self._draws = torch.zeros(nworld, dtype=torch.long, device=self.torch_device)
     self.next_layout.copy_(torch.arange(nworld, device=self.torch_device) % nl)
+    self.grid = primitive_grid(bank, cfg.lidar_grid) if cfg.lidar_grid > 0 else None
+    """The lidar's per-layout primitive grid (``LayoutPoolConfig.lidar_grid``), or None."""
+    if self.grid is not None:
+      self._cell_count = wp.array(self.grid.count, dtype=int, device=dev)
+      self._cell_items = wp.array(self.grid.items, dtype=int, device=dev)
 
   @property
   def num_layouts(self) -> int:
@@ -743,6 +804,115 @@ def _scan_pool(
   ranges_out[w, b] = lidar_reading(hit, d, rng, noise_sd, resolution, rmin, rmax)
 
 
+@wp.func
+def _ray_prim(kind: int, ox: float, oy: float, dx: float, dy: float, r: vec6f) -> float:
+  if kind == 0:
+    return _ray_box(ox, oy, dx, dy, r)
+  if kind == 1:
+    return _ray_circle(ox, oy, dx, dy, r)
+  return _ray_tri(ox, oy, dx, dy, r)
+
+
+@wp.func
+def _first_cross(g: float, d: float) -> float:
+  """Ray length (in cells) from grid coordinate g to the next cell boundary along direction d."""
+  if d > 1.0e-9:
+    return (wp.floor(g) + 1.0 - g) / d
+  if d < -1.0e-9:
+    return (g - wp.floor(g)) / (-d)
+  return 1.0e30
+
+
+@wp.kernel
+def _scan_pool_grid(
+  # Model:
+  slot_kind: wp.array[int],
+  grid_origin: wp.vec2,
+  cell: float,
+  nx: int,
+  ny: int,
+  cell_count: wp.array2d[int],
+  cell_items: wp.array3d[int],
+  angles: wp.array2d[float],
+  mount: wp.vec3,
+  qadr: wp.vec3i,
+  noise_sd: float,
+  resolution: float,
+  rmin: float,
+  rmax: float,
+  seed: int,
+  # Data in:
+  layout_in: wp.array[int],
+  rec_in: wp.array2d[vec6f],
+  qpos_in: wp.array2d[float],
+  mask_in: wp.array[int],
+  counter_in: wp.array[int],
+  # Data out:
+  true_out: wp.array2d[float],
+  ranges_out: wp.array2d[float],
+):
+  w, b = wp.tid()
+  if mask_in[w] == 0:
+    return
+  a = angles[w % angles.shape[0], b]
+  limit = 2.0 * rmax
+  best = limit
+  if not wp.isfinite(a):
+    true_out[w, b] = -1.0
+    ranges_out[w, b] = rmax
+    return
+  origin, direction = beam_ray(qpos_in, w, qadr, mount, a)
+  ox = origin[0]
+  oy = origin[1]
+  dx = direction[0]
+  dy = direction[1]
+  lay = layout_in[w]
+  # Amanatides-Woo walk over the cells the beam crosses (lengths in cells)
+  gx = (ox - grid_origin[0]) / cell
+  gy = (oy - grid_origin[1]) / cell
+  cx = int(wp.floor(gx))
+  cy = int(wp.floor(gy))
+  sx = 1
+  if dx < 0.0:
+    sx = -1
+  sy = 1
+  if dy < 0.0:
+    sy = -1
+  tdx = 1.0e30
+  if wp.abs(dx) > 1.0e-9:
+    tdx = 1.0 / wp.abs(dx)
+  tdy = 1.0e30
+  if wp.abs(dy) > 1.0e-9:
+    tdy = 1.0 / wp.abs(dy)
+  tmx = _first_cross(gx, dx)
+  tmy = _first_cross(gy, dy)
+  for _step in range(nx + ny + 2):
+    if cx < 0 or cy < 0 or cx >= nx or cy >= ny:
+      break
+    c = cy * nx + cx
+    for j in range(cell_count[lay, c]):
+      k = cell_items[lay, c, j]
+      t = _ray_prim(slot_kind[k], ox, oy, dx, dy, rec_in[w, k])
+      if t >= 0.0 and t < best:
+        best = t
+    t_exit = wp.min(tmx, tmy) * cell
+    if best <= t_exit or t_exit > limit:
+      break
+    if tmx < tmy:
+      tmx = tmx + tdx
+      cx = cx + sx
+    else:
+      tmy = tmy + tdy
+      cy = cy + sy
+  hit = best < limit
+  d = float(-1.0)
+  if hit:
+    d = best
+  true_out[w, b] = d
+  rng = wp.rand_init(hash_seed(seed, w), counter_in[w] * angles.shape[1] + b)
+  ranges_out[w, b] = lidar_reading(hit, d, rng, noise_sd, resolution, rmin, rmax)
+
+
 @wp.kernel
 def _min_range(nbeam: int, ranges_in: wp.array2d[float], mask_in: wp.array[int], min_out: wp.array[float]):
   w = wp.tid()
@@ -781,6 +951,38 @@ class PoolLidar:
 
   def scan(self, qpos: wp.array, mask: wp.array, counter: wp.array) -> None:
     cfg, L = self.cfg, self.layouts
+    if L.grid is not None:
+      g = L.grid
+      wp.launch(
+        _scan_pool_grid,
+        dim=(self.nworld, cfg.n_beams),
+        inputs=[
+          L._slot_kind,
+          wp.vec2(*g.origin),
+          g.cell,
+          g.dims[0],
+          g.dims[1],
+          L._cell_count,
+          L._cell_items,
+          self.angle_table,
+          self.mount,
+          self.qadr,
+          cfg.noise_sd,
+          cfg.resolution,
+          cfg.min_range,
+          cfg.max_range,
+          self.seed,
+          L._layout,
+          L.rec,
+          qpos,
+          mask,
+          counter,
+        ],
+        outputs=[self.true_dist, self.ranges],
+        device=self.device,
+      )
+      wp.launch(_min_range, dim=self.nworld, inputs=[cfg.n_beams, self.ranges, mask], outputs=[self.min_range], device=self.device)
+      return
     wp.launch(
       _scan_pool,
       dim=(self.nworld, cfg.n_beams),

@@ -59,7 +59,7 @@ stage floor 20 $PY -m aslam.perf.floor --n $N --steps-per-env $T "${ceil[@]}" --
       scaling) sed -n '/^scaling (/,$p' "$LOGS/scaling.log" | head -40 ;;
       floor) grep "^|\|^floor" "$LOGS/floor.log" | head -16 ;;
     esac
-    grep -h "FAILED\|Error\|error\|capture failed\|exit [1-9]" "$LOGS/$s.log" | head -5
+    grep -h "FAILED\|Traceback\|Error:\|capture failed\|exit [1-9]" "$LOGS/$s.log" | grep -v "^graph check" | head -5
   done
 } > "$OUT/summary.txt" 2>/dev/null
 tar -czf "$OUT/perf_logs.tar.gz" -C "$OUT" logs && rm -rf "$LOGS"

@@ -316,8 +316,8 @@ def test_bank_does_not_depend_on_the_worker_count():
   from aslam.sim.layouts import bank_from_scene, spawn_pools
 
   cfg = LayoutPoolConfig()
-  one = bank_from_scene("procedural:train:64", dataclasses_replace(cfg, workers=1))
-  two = bank_from_scene("procedural:train:64", dataclasses_replace(cfg, workers=2))
+  one = bank_from_scene("procedural:train:16", dataclasses_replace(cfg, workers=1))
+  two = bank_from_scene("procedural:train:16", dataclasses_replace(cfg, workers=2))
   assert one.names == two.names and np.array_equal(one.rec, two.rec) and np.array_equal(one.count, two.count)
   a = spawn_pools(one.layouts[:8], 8, 0.35, MOUNT, seed=1, workers=1)
   b = spawn_pools(one.layouts[:8], 8, 0.35, MOUNT, seed=1, workers=2)

@@ -164,7 +164,7 @@ BAD_CASES = [
   (["eval", "--agent", "random", "--scenes", "nosuch", "--device", "cpu"], "nosuch"),
   (["eval", "--agent", "random", "--scenes", "env1", "--out-root", f"{BLOCK}/r", "--device", "cpu"], "not a folder"),
   (["validate", "--num-envs", "0", "--steps", "-5"], "--steps"),
-  (["validate", "--envs", "0"], "--envs"),
+  (["validate", "--envs", "0"], "--envs"),  # the old name is refused, naming it
   (["validate", "--out", f"{BLOCK}/v"], "not a folder"),
   (["play", "--checkpoint", "env1_uncertainty", "--steps", "0"], "--steps"),
   (["play", "--checkpoint", "env1_uncertainty", "--num-envs", "0"], "--num-envs"),

@@ -85,15 +85,15 @@ def check_policy(n: int = 1024, steps: int = 16, device: str | None = None, tol:
 
 def main(argv: list[str]) -> None:
   ap = argparse.ArgumentParser(prog="python -m aslam.perf.graphcheck", description=__doc__)
-  ap.add_argument("--envs", type=int, default=256)
+  ap.add_argument("--num-envs", type=int, default=256)
   ap.add_argument("--steps", type=int, default=30)
   ap.add_argument("--device", default=None)
   ap.add_argument("--out", type=Path)
   a = ap.parse_args(argv)
-  if a.envs < 1 or a.steps < 2:
-    raise SystemExit("--envs >= 1 and --steps >= 2")
+  if a.num_envs < 1 or a.steps < 2:
+    raise SystemExit("--num-envs >= 1 and --steps >= 2")
   res = []
-  for fn, kw in ((check_policy, {"n": max(a.envs, 4), "steps": min(a.steps, 16)}), (check_env, {"n": a.envs, "steps": a.steps})):
+  for fn, kw in ((check_policy, {"n": max(a.num_envs, 4), "steps": min(a.steps, 16)}), (check_env, {"n": a.num_envs, "steps": a.steps})):
     try:
       r = fn(device=a.device, **kw)
     except Exception as e:

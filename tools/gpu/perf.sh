@@ -43,7 +43,7 @@ if $PY -c "import torch,sys; sys.exit(0 if torch.cuda.is_available() else 1)"; t
 fi
 stage learner 100 $PY -m aslam bench --what learner --sizes $N --learner-steps $T --repeats 2 "${LV[@]}" --out "$OUT/learner.json"
 stage e2e 200 $PY -m aslam.perf.e2e --num-envs $E2E_N --steps-per-env $T --iterations 2 "${E2E_V[@]}" --budget-s 150 --out "$OUT/e2e.json"
-stage graphcheck 40 $PY -m aslam.perf.graphcheck --envs $CHECK_N --out "$OUT/graphcheck.json"
+stage graphcheck 40 $PY -m aslam.perf.graphcheck --num-envs $CHECK_N --out "$OUT/graphcheck.json"
 stage scaling 140 $PY -m aslam bench --what scaling --sizes $SIZES --reps $REPS --scaling-steps $SCALE_T --scaling-budget-s 115 --out "$OUT/scaling.json"
 ceil=(); [ -f "$OUT/ceilings.json" ] && ceil=(--ceilings "$OUT/ceilings.json")
 stage floor 20 $PY -m aslam.perf.floor --n $N --steps-per-env $T "${ceil[@]}" --scaling "$OUT/scaling.json" --train "$OUT/e2e.json" --learner "$OUT/learner.json" --out "$OUT/floor.json"

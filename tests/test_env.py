@@ -162,3 +162,20 @@ def test_time_out(sim):
   assert stats["episodes"] == N and stats["timeout"] == 1.0 and stats["length"] == 3.0
   # standing still earns no exploration: the return is the sum of the -R_abs terms only
   assert stats["return/explore"] == 0.0 and stats["return"] < 0
+
+
+def test_start_from_sim_reproduces_a_bare_sim_rollout():
+  """start_from_sim: the env adopts the sim's poses without a reset, so the same agent gives the very
+  same trajectory and noise as driving the bare sim (what the validation rollouts rely on)."""
+  from aslam.agents import WanderAgent, drive, wander
+
+  cfg = SimConfig(num_envs=2, device="cpu", seed=5)
+  bare, inner = BatchSim(cfg), BatchSim(cfg)
+  start = inner.pose.clone()
+  for k in range(15):
+    v, w = wander(bare.ranges, k)
+    bare.step(v, w)
+  env = ActiveSlamEnv(EnvConfig(sim=cfg, slam="toy", auto_reset=False), sim=inner, start_from_sim=True)
+  assert torch.equal(env.est_pose, start)
+  drive(env, WanderAgent(), 15, freeze_finished=False)
+  assert torch.equal(inner.pose, bare.pose) and torch.equal(inner.odom, bare.odom) and torch.equal(inner.ranges, bare.ranges)

@@ -103,9 +103,11 @@ class ActiveSlamEnv(VecEnv):
     sim: an existing BatchSim to drive (e.g. shared by tests); None builds one from ``cfg.sim``.
     slam: a SlamBackend instance, or a factory ``slam(sim) -> SlamBackend``; None builds
       ``cfg.slam`` with ``make_slam_backend``.
+    start_from_sim: the first episodes start where ``sim``'s robots stand, without a spawn draw or a
+      sim reset (its noise streams continue untouched: a rollout that reproduces a bare-sim one).
   """
 
-  def __init__(self, cfg: EnvConfig, sim: BatchSim | None = None, slam: SlamBackend | SlamFactory | None = None):
+  def __init__(self, cfg: EnvConfig, sim: BatchSim | None = None, slam: SlamBackend | SlamFactory | None = None, start_from_sim: bool = False):
     self.cfg = cfg
     self.sim = sim if sim is not None else BatchSim(cfg.sim)
     self.num_envs = n = self.sim.num_envs
@@ -170,7 +172,11 @@ class ActiveSlamEnv(VecEnv):
     self.curriculum_fraction = 1.0
     """Share of the layout bank (easiest first) that resets draw from (the curriculum)."""
     self.on_iteration(0)
-    self.reset()
+    if start_from_sim:  # the episodes start where the sim's robots stand: no spawn draw, no sim reset
+      self._reset_masked(self._all, self.sim.pose.clone(), reset_sim=False)
+      self._obs = self._observe()
+    else:
+      self.reset()
 
   def on_iteration(self, iteration: int) -> None:
     """Called by the runner before the first and after every PPO iteration: advances the curriculum."""
@@ -318,15 +324,17 @@ class ActiveSlamEnv(VecEnv):
     self._obs = self._observe()
     return self._obs
 
-  def _reset_masked(self, mask: torch.Tensor, poses: torch.Tensor | None = None) -> None:
+  def _reset_masked(self, mask: torch.Tensor, poses: torch.Tensor | None = None, reset_sim: bool = True) -> None:
     """Resets the envs where ``mask`` (N,) is true to ``poses`` (N, 3) (spawn samples when None; with
-    per-world layouts, a new layout for each reset env and a spawn pose in it)."""
+    per-world layouts, a new layout for each reset env and a spawn pose in it); ``reset_sim`` False
+    leaves the sim as it stands (``poses`` are then its current ones)."""
     if poses is None and self.sim.layouts is not None:
       self.sim.layouts.draw(mask)
       poses = self.sim.layouts.sample_spawn()
     elif poses is None:
       poses = self.sample_spawn(self.num_envs)
-    self.sim.reset_masked(mask, poses)
+    if reset_sim:
+      self.sim.reset_masked(mask, poses)
     start = self.sim.pose  # the reset poses, yaw wrapped
     self.slam.reset_masked(mask, start)
     if self.cfg.uncertainty.mode != "fixed":

@@ -149,8 +149,7 @@ def run_rollout(
   try:
     # no auto-reset, no spawn filtering: the robots wander from the sim's draw for all steps
     env_cfg = EnvConfig(sim=sim_cfg, slam="toy", auto_reset=False, spawn_clearance=0.0, episode_length=steps + 1)
-    env = ActiveSlamEnv(env_cfg, sim=sim, slam=fan)
-    env.reset(poses=start)
+    env = ActiveSlamEnv(env_cfg, sim=sim, slam=fan, start_from_sim=True)
     for name in objs:
       read(name, 0, None)
     drive(env, WanderAgent(), steps, record, freeze_finished=False)

@@ -28,7 +28,7 @@ def test_soak_clean_run_writes_report(tmp_path: Path, capsys):
 def test_soak_reports_nan_and_overflow(tmp_path: Path, monkeypatch, capsys):
   from aslam.env import ActiveSlamEnv
 
-  orig = ActiveSlamEnv._step_rest  # what GraphedEnvStep runs after the sim (the captured part on CUDA)
+  orig = ActiveSlamEnv.step_rest  # what GraphedEnvStep runs after the sim (the captured part on CUDA)
   calls = {"n": 0}
 
   def bad_step(self, *args, **kwargs):
@@ -39,7 +39,7 @@ def test_soak_reports_nan_and_overflow(tmp_path: Path, monkeypatch, capsys):
       self.sim._overflow.assign(np.array([1, 999, 0, 0], dtype=np.int32))  # a contact buffer overflow
     return out
 
-  monkeypatch.setattr(ActiveSlamEnv, "_step_rest", bad_step)
+  monkeypatch.setattr(ActiveSlamEnv, "step_rest", bad_step)
   out = tmp_path / "soak.json"
   with pytest.raises(SystemExit) as e:
     main(

@@ -41,6 +41,8 @@ class ResultsInputs:
   out: Path = Path("docs/results.md")
   """The page; its figures go to ``<out's folder>/figures/results/``."""
   title: str = "Results"
+  notes: Path | None = None
+  """A markdown file put on the page after the title (context: what was run, what is missing)."""
 
 
 def _read_json(path: Path) -> dict[str, Any]:
@@ -152,6 +154,8 @@ def write_results(inputs: ResultsInputs) -> Path:
   fig_dir = out.parent / "figures" / "results"
   rel = fig_dir.relative_to(out.parent)
   lines = [f"# {inputs.title}", "", "Made by `aslam results` from the folders below; every number comes from their files.", ""]
+  if inputs.notes is not None:
+    lines += [Path(inputs.notes).read_text().rstrip(), ""]
   # --- runs -----------------------------------------------------------------------------------
   if inputs.runs:
     lines += [
@@ -195,7 +199,17 @@ def write_results(inputs: ResultsInputs) -> Path:
   return out
 
 
-def results(evals: tuple[Path, ...], runs: tuple[Path, ...] = (), out: Path = Path("docs/results.md"), title: str = "Results") -> None:
-  """Write the results page (tables beside the paper, curves, maps, training curves) from eval and train folders."""
-  page = write_results(ResultsInputs(evals=tuple(evals), runs=tuple(runs), out=out, title=title))
+def results(
+  evals: tuple[Path, ...], runs: tuple[Path, ...] = (), out: Path = Path("docs/results.md"), title: str = "Results", notes: Path | None = None
+) -> None:
+  """Write the results page (tables beside the paper, curves, maps, training curves) from eval and train folders.
+
+  Args:
+    evals: `aslam eval` output folders (metrics.json and figures).
+    runs: `aslam train` run folders (config.json, events, train_*.log).
+    out: the page; figures go to <its folder>/figures/results/.
+    title: the page's title.
+    notes: a markdown file put after the title.
+  """
+  page = write_results(ResultsInputs(evals=tuple(evals), runs=tuple(runs), out=out, title=title, notes=notes))
   print(f"wrote {page}")

@@ -221,3 +221,17 @@ def test_sigterm_stops_after_the_iteration_with_a_checkpoint(tmp_path: Path):
   ckpts = sorted((root / "s").glob("model_*.pt"))
   assert len(ckpts) == 1 and 1 <= int(ckpts[0].stem.split("_")[1]) < 10000
   assert list((root / "s").glob("events.out.tfevents.*"))
+
+
+def test_train_help_lists_each_setting_once(capsys):
+  """--scene, --num-envs, --seed, --device and --variant are the flags of env.sim.* / env.variant: the
+  nested names are not listed beside them (nothing is copied or overwritten after parsing)."""
+  with pytest.raises(SystemExit):
+    main(["train", "--help"])
+  out = capsys.readouterr().out
+  for flag in ("--scene", "--num-envs", "--seed", "--device", "--variant", "--iterations", "--ppo.learning-rate"):
+    assert flag in out, flag
+  for nested in ("--env.sim.scene", "--env.sim.num-envs", "--env.sim.num-worlds", "--env.sim.seed", "--env.sim.device", "--env.variant", "--run."):
+    assert nested not in out, nested
+  cfg = resolve(train_config(scene="env2", num_envs=3, seed=7, device="cpu", variant="exploratory"))
+  assert (cfg.env.sim.scene, cfg.env.sim.num_envs, cfg.env.sim.seed, cfg.env.variant) == ("env2", 3, 7, "exploratory")

@@ -113,7 +113,7 @@ class SimRobot:
     }
     if cfg.ground_truth_topic:
       self._pubs["gt"] = tr.publisher(cfg.ground_truth_topic, M.Odometry, RELIABLE_QOS)
-    mount = sim.robot.lidar_pos
+    mount = sim.lidar_geometry.mount
     static = tr.publisher(cfg.tf_static_topic, M.TFMessage, LATCHED_QOS)
     st = transform(cfg.base_frame, cfg.scan_frame, np.array([mount[0], mount[1], 0.0]), 0.0)
     st.transform.translation.z = float(mount[2])

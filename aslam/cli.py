@@ -123,6 +123,17 @@ def _parse(tyro, fn, rest: list[str], name: str, help_text: str, debug: bool) ->
 
 
 def main(argv: list[str] | None = None) -> None:
+  """Runs one command (``_run``); output piped into a reader that closed early (``aslam ... | head``)
+  ends quietly with status 141, as a shell pipeline would."""
+  try:
+    _run(argv)
+  except BrokenPipeError:
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, sys.stdout.fileno())  # the interpreter's final flush must not fail again
+    raise SystemExit(141) from None
+
+
+def _run(argv: list[str] | None = None) -> None:
   """Runs one command. A user error ends with one line on stderr naming the problem and exit
   status 2 (no traceback; ``--debug`` anywhere on the line, or ASLAM_DEBUG=1, shows it); Ctrl-C
   ends with status 130, SIGTERM with 143, outputs in progress removed."""

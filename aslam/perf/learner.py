@@ -157,8 +157,8 @@ def bench_learner(
           runner.learn(1, profile=True)
           pol.append(runner.timings["policy"])
           upd.append(runner.timings["update"])
-        ps = runner._policy_step
-        extra = {"capture_error": ps.capture_error} if ps is not None and ps.capture_error else {}
+        why = runner.capture_errors().get("graph_policy")
+        extra = {"capture_error": why} if why else {}
         t = steps_per_env
         base = {"n": n, "variant": name, "steps_per_env": t, "fast": dataclasses.asdict(cfg.fast), **extra}
         rows.append({"stage": "policy", "ms": 1e3 * statistics.median(pol) / t, **base})

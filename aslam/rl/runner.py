@@ -271,6 +271,11 @@ class AslamRunner(OnPolicyRunner):
         self.save(os.path.join(self.logger.log_dir, f"model_{self.current_learning_iteration}.pt"))
       writer.flush()
 
+  def capture_errors(self) -> dict[str, str]:
+    """Why a graphed rollout part ('graph_policy', 'graph_env') fell back to eager steps, for the parts built so far."""
+    parts = (("graph_policy", self._policy_step), ("graph_env", self._env_step))
+    return {name: part.capture_error for name, part in parts if part is not None and part.capture_error}
+
   def _rollout_policy(self, obs):
     """The graphed policy step (``fast.graph_policy``), built on first use; None: rsl-rl's act."""
     if not self.fast.graph_policy:

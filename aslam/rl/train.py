@@ -154,9 +154,8 @@ def benchmark_throughput(cfg: TrainConfig, iterations: int = 3, warmup: int = 1,
     "seconds_per_iteration": wall / iterations,
     "fast": to_dict(cfg.fast),
   }
-  for name, part in (("graph_policy", runner._policy_step), ("graph_env", runner._env_step)):
-    if part is not None and part.capture_error:
-      out[f"{name}_capture_error"] = part.capture_error
+  for name, why in runner.capture_errors().items():
+    out[f"{name}_capture_error"] = why
   if profile:
     env.stage_times = {}
     runner.learn(iterations, profile=True)

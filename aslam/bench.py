@@ -256,9 +256,9 @@ def bench(
     results["slam"] = [r.__dict__ for r in rows]
   if what in ("accuracy", "all"):
     # ATE, NEES and corr(error, U) per scene x driver x SLAM variant (the protocol of
-    # aslam.validate.consistency, docs/validation.md "Covariance consistency")
+    # aslam.eval.consistency, docs/validation.md "Covariance consistency")
+    from aslam.eval.consistency import consistency_table
     from aslam.slam import SlamConfig
-    from aslam.validate.consistency import consistency_table
 
     acc_n = accuracy_envs or (64 if cuda else max(sizes))
     acc_steps = accuracy_steps or (600 if cuda else 60)

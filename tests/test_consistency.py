@@ -8,9 +8,9 @@ import pytest
 import torch
 import warp as wp
 
+from aslam.eval import consistency as C
 from aslam.rl.config import from_dict, to_dict
 from aslam.slam import SlamConfig, WarpSlam
-from aslam.validate import consistency as C
 
 wp.config.quiet = True
 

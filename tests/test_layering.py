@@ -27,10 +27,7 @@ LEVELS = [
 ]
 LEVEL = {u: i for i, units in enumerate(LEVELS) for u in units}
 
-KNOWN_UPWARD = {
-  ("rl", "ros2"),  # aslam play --record writes a rosbag through aslam.ros2.record
-  ("validate", "eval"),  # validate.consistency records with the evaluation's env and starts
-}
+KNOWN_UPWARD: set[tuple[str, str]] = set()
 """Upward edges that exist today, each with its reason; a new one fails the test."""
 
 

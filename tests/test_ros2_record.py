@@ -107,7 +107,7 @@ def test_eval_record_writes_one_bag_per_run(tmp_path):
 
 @pytest.mark.slow
 def test_play_record_writes_the_rollout(tmp_path):
-  from aslam.rl.play import play
+  from aslam.eval.play import play
 
   s = play("env1_uncertainty", steps=6, scene="env2", device="cpu", out=tmp_path / "p.png", record=tmp_path / "bags")
   msgs, _ = _read(Path(s["bag"]))

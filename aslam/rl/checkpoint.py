@@ -1,7 +1,7 @@
 """Safe checkpoint loading: the one place where aslam opens a ``.pt`` file.
 
 Checkpoints are meant to be shared, so a checkpoint is untrusted input. ``torch.load`` with
-``weights_only=False`` (rsl-rl's ``OnPolicyRunner.load``) unpickles arbitrary objects, i.e. runs
+weights-only mode off (rsl-rl's ``OnPolicyRunner.load``) unpickles arbitrary objects, i.e. runs
 whatever code the file names. ``load_checkpoint`` always passes ``weights_only=True``: torch's
 restricted unpickler then builds only tensors, storages, ``OrderedDict`` and the plain Python
 containers and scalars (dict, list, tuple, set, str, bytes, int, float, bool, None), plus the

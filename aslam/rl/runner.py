@@ -385,7 +385,7 @@ class AslamRunner(OnPolicyRunner):
   def load(self, path: str, load_cfg: dict | None = None, strict: bool = True, map_location: str | None = None) -> dict:
     """Loads a checkpoint written by ``save`` (iteration count included); returns its infos.
 
-    Replaces ``OnPolicyRunner.load``, which unpickles with ``weights_only=False`` (a checkpoint could
+    Replaces ``OnPolicyRunner.load``, which unpickles with weights-only mode off (a checkpoint could
     run code): the dict is read with ``aslam.rl.checkpoint.load_checkpoint`` (weights only) and
     handed to the algorithm as rsl-rl does. ``load_cfg`` as rsl-rl's (None: actor, critic,
     optimizer and iteration count); CheckpointError naming the file if a needed entry is missing.

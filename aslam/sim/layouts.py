@@ -743,6 +743,15 @@ def _ray_tri(ox: float, oy: float, dx: float, dy: float, r: vec6f) -> float:
   return best
 
 
+@wp.func
+def _ray_prim(kind: int, ox: float, oy: float, dx: float, dy: float, r: vec6f) -> float:
+  if kind == 0:
+    return _ray_box(ox, oy, dx, dy, r)
+  if kind == 1:
+    return _ray_circle(ox, oy, dx, dy, r)
+  return _ray_tri(ox, oy, dx, dy, r)
+
+
 @wp.kernel
 def _scan_pool(
   # Model:
@@ -785,14 +794,7 @@ def _scan_pool(
     s0 = group_start[gi]
     kind = group_kind[gi]
     for k in range(s0, s0 + count_in[w, gi]):
-      r = rec_in[w, k]
-      t = float(-1.0)
-      if kind == 0:
-        t = _ray_box(ox, oy, dx, dy, r)
-      elif kind == 1:
-        t = _ray_circle(ox, oy, dx, dy, r)
-      else:
-        t = _ray_tri(ox, oy, dx, dy, r)
+      t = _ray_prim(kind, ox, oy, dx, dy, rec_in[w, k])
       if t >= 0.0 and t < best:
         best = t
   hit = best < limit
@@ -802,15 +804,6 @@ def _scan_pool(
   true_out[w, b] = d
   rng = wp.rand_init(hash_seed(seed, w), counter_in[w] * angles.shape[1] + b)
   ranges_out[w, b] = lidar_reading(hit, d, rng, noise_sd, resolution, rmin, rmax)
-
-
-@wp.func
-def _ray_prim(kind: int, ox: float, oy: float, dx: float, dy: float, r: vec6f) -> float:
-  if kind == 0:
-    return _ray_box(ox, oy, dx, dy, r)
-  if kind == 1:
-    return _ray_circle(ox, oy, dx, dy, r)
-  return _ray_tri(ox, oy, dx, dy, r)
 
 
 @wp.func

@@ -177,6 +177,40 @@ def _inflate_unobserved(sp: wp.mat33d, var_uniform: wp.vec2d, ratio: wp.float64,
   return out
 
 
+@wp.func
+def _match_gate(
+  e: int,
+  min_beams: int,
+  margin_ref: float,
+  map_weight_min: float,
+  used_in: wp.array[int],
+  stats_in: wp.array[wp.vec3],
+  map_ready_io: wp.array[int],
+  degenerate_io: wp.array[int],
+  quality_out: wp.array[float],
+  weight_out: wp.array[float],
+) -> float:
+  """The match's quality q for env ``e`` (normalized score times the best-to-second margin), and the map
+  weight of the scan; -1 when the scan gives no measurement: too few usable beams (counted as
+  degenerate, not mapped) or the first usable scan of the episode (nothing to match against: mapped
+  at full weight)."""
+  if used_in[e] < min_beams:
+    degenerate_io[e] = degenerate_io[e] + 1
+    quality_out[e] = 0.0
+    weight_out[e] = 0.0
+    return -1.0
+  if map_ready_io[e] == 0:
+    map_ready_io[e] = 1
+    quality_out[e] = 0.0
+    weight_out[e] = 1.0
+    return -1.0
+  st = stats_in[e]
+  q = st[0] * wp.clamp((st[0] - st[1]) / margin_ref, 0.0, 1.0)
+  quality_out[e] = q
+  weight_out[e] = map_weight_min + (1.0 - map_weight_min) * q
+  return q
+
+
 @wp.kernel
 def _finalize_match_kernel(
   # Model:
@@ -207,23 +241,8 @@ def _finalize_match_kernel(
 ):
   e = wp.tid()
   n = count_in[e]
-  used = used_in[e]
-  if used < min_beams:
-    degenerate_io[e] = degenerate_io[e] + 1
-    quality_out[e] = 0.0
-    weight_out[e] = 0.0
-    return
-  if map_ready_io[e] == 0:
-    # first usable scan of the episode: nothing to match against, map it at full weight
-    map_ready_io[e] = 1
-    quality_out[e] = 0.0
-    weight_out[e] = 1.0
-    return
-  st = stats_in[e]
-  q = st[0] * wp.clamp((st[0] - st[1]) / margin_ref, 0.0, 1.0)
-  quality_out[e] = q
-  weight_out[e] = map_weight_min + (1.0 - map_weight_min) * q
-  if q < min_quality:
+  q = _match_gate(e, min_beams, margin_ref, map_weight_min, used_in, stats_in, map_ready_io, degenerate_io, quality_out, weight_out)
+  if q < 0.0 or q < min_quality:  # q < 0: no measurement from this scan
     return
   z = best_in[e]
   sxy = wp.float64(sd_xy[1] - q * (sd_xy[1] - sd_xy[0]))
@@ -311,23 +330,9 @@ def _finalize_gradient_kernel(
   no information and the measurement keeps the prediction's component along it."""
   e = wp.tid()
   n = count_in[e]
-  used = used_in[e]
   weak_out[e] = 0
-  if used < min_beams:
-    degenerate_io[e] = degenerate_io[e] + 1
-    quality_out[e] = 0.0
-    weight_out[e] = 0.0
-    return
-  if map_ready_io[e] == 0:
-    map_ready_io[e] = 1
-    quality_out[e] = 0.0
-    weight_out[e] = 1.0
-    return
-  st = stats_in[e]
-  q = st[0] * wp.clamp((st[0] - st[1]) / margin_ref, 0.0, 1.0)
-  quality_out[e] = q
-  weight_out[e] = map_weight_min + (1.0 - map_weight_min) * q
-  if q < min_quality or gcount_in[e] < 3:
+  q = _match_gate(e, min_beams, margin_ref, map_weight_min, used_in, stats_in, map_ready_io, degenerate_io, quality_out, weight_out)
+  if q < 0.0 or q < min_quality or gcount_in[e] < 3:
     return
   z = best_in[e]
   h = ginfo_in[e]

@@ -41,8 +41,7 @@ TARGET_IT=$(( (TARGET_STEPS + PER_IT - 1) / PER_IT ))
 LOG="$OUT/generalization.log"
 log() { echo "[generalization.sh +$(( $(date +%s) - T0 ))s] $*" | tee -a "$LOG"; }
 left() { echo $(( BUDGET - RESERVE - ($(date +%s) - T0) )); }
-newest() { ls "$1"/model_*.pt 2>/dev/null | sed 's/.*model_\([0-9]*\)\.pt/\1 &/' | sort -n | tail -1 | cut -d' ' -f2; }
-iter_of() { [ -n "$1" ] && basename "$1" .pt | sed 's/model_//' || echo 0; }
+. "$(dirname "$0")/runs.sh"                 # newest, iter_of, unpack_resume, pack_run
 scene_of() { [ "$1" = "env1" ] && echo env1 || echo procedural; }
 extra_of() { [ "$1" = "env1" ] && echo "" || echo "$BANK --env.curriculum.enabled --env.curriculum.ramp-iterations $RAMP"; }
 
@@ -50,21 +49,8 @@ mkdir -p "$RUNS" "$EVALS"
 command -v nvidia-smi >/dev/null && nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee -a "$LOG"
 log "budget ${BUDGET}s, target ${TARGET_IT} iterations of ${NUM_ENVS} x ${STEPS} per run (${TARGET_STEPS} env-steps)"
 
-for r in env1 procgen; do                   # checkpoints carried in from an earlier call
-  if [ -f ".resume/$r.tgz" ]; then
-    have=$(iter_of "$(newest "$RUNS/$r")")
-    tmp=$(mktemp -d); tar -C "$tmp" -xzf ".resume/$r.tgz"
-    carried=$(iter_of "$(newest "$tmp/$r")")
-    if [ "$carried" -gt "$have" ]; then rm -rf "$RUNS/$r"; mv "$tmp/$r" "$RUNS/$r"; log "$r: resuming from the carried checkpoint (iteration $carried)"; fi
-    rm -rf "$tmp"
-  fi
-done
+unpack_resume env1 procgen              # checkpoints carried in from an earlier call
 
-pack_run() {
-  local r=$1 ck; ck=$(newest "$RUNS/$r"); [ -n "$ck" ] || return 0
-  (cd "$RUNS" && tar -czf "$OUT/run_$r.tgz.tmp" "$r/$(basename "$ck")" "$r/config.json" $(ls "$r"/events.out.tfevents.* "$r"/train*.log 2>/dev/null)) \
-    && mv "$OUT/run_$r.tgz.tmp" "$OUT/run_$r.tgz" && log "packed $r at iteration $(iter_of "$ck") -> run_$r.tgz"
-}
 
 # --- 1. training: both runs to the same env-step budget ------------------------------------------
 all_trained=1

@@ -35,23 +35,14 @@ TARGET_IT=$(( (TARGET_STEPS + PER_IT - 1) / PER_IT ))
 LOG="$OUT/paper.log"
 log() { echo "[paper.sh +$(( $(date +%s) - T0 ))s] $*" | tee -a "$LOG"; }
 left() { echo $(( BUDGET - RESERVE - ($(date +%s) - T0) )); }
-newest() { ls "$1"/model_*.pt 2>/dev/null | sed 's/.*model_\([0-9]*\)\.pt/\1 &/' | sort -n | tail -1 | cut -d' ' -f2; }
-iter_of() { [ -n "$1" ] && basename "$1" .pt | sed 's/model_//' || echo 0; }
+. "$(dirname "$0")/runs.sh"                 # newest, iter_of, unpack_resume, pack_run
 
 mkdir -p "$RUNS" "$EVALS"
 command -v nvidia-smi >/dev/null && nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee -a "$LOG"
 log "budget ${BUDGET}s, target ${TARGET_IT} iterations of ${NUM_ENVS} x ${STEPS} per variant (${TARGET_STEPS} env-steps)"
 
 # --- 0. checkpoints carried in from an earlier call on another machine -----------------------------
-for v in $VARIANTS; do
-  if [ -f ".resume/$v.tgz" ]; then
-    have=$(iter_of "$(newest "$RUNS/$v")")
-    tmp=$(mktemp -d); tar -C "$tmp" -xzf ".resume/$v.tgz"
-    carried=$(iter_of "$(newest "$tmp/$v")")
-    if [ "$carried" -gt "$have" ]; then rm -rf "$RUNS/$v"; mv "$tmp/$v" "$RUNS/$v"; log "$v: resuming from the carried checkpoint (iteration $carried)"; fi
-    rm -rf "$tmp"
-  fi
-done
+unpack_resume $VARIANTS
 
 # --- 1a. baselines (frontier, random) need no training: with BASELINES_BESIDE=1 they are evaluated in
 # a background process beside the training (same seed -> the same starts as the policies' evaluation)
@@ -70,11 +61,6 @@ if [ "${BASELINES_BESIDE:-0}" = "1" ]; then
 fi
 
 # --- 1b. training, one variant after the other --------------------------------------------------
-pack_run() {  # $1 variant: newest checkpoint + config + events + log -> $OUT/run_$1.tgz
-  local v=$1 ck; ck=$(newest "$RUNS/$v"); [ -n "$ck" ] || return 0
-  (cd "$RUNS" && tar -czf "$OUT/run_$v.tgz.tmp" "$v/$(basename "$ck")" "$v/config.json" $(cd "$RUNS" && ls "$v"/events.out.tfevents.* "$v"/train*.log 2>/dev/null)) \
-    && mv "$OUT/run_$v.tgz.tmp" "$OUT/run_$v.tgz" && log "packed $v at iteration $(iter_of "$ck") -> run_$v.tgz"
-}
 all_trained=1
 for v in $VARIANTS; do
   k=$(iter_of "$(newest "$RUNS/$v")")

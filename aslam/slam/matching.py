@@ -27,18 +27,22 @@ from aslam.slam.grid import lidar_origin
 
 
 @wp.func
-def occupancy(logodds: wp.array3d[float], e: int, gx: float, gy: float) -> float:
-  """Bilinear occupancy probability at grid coordinates (gx, gy) in cells (cell centres at
-  integer + 0.5); 0.5 outside the grid."""
+def _bilinear_cell(gx: float, gy: float):
+  """Lower-left cell (ix, iy) of the 2x2 cells around grid coordinates (gx, gy) (cell centres at
+  integer + 0.5) and the interpolation weights (tx, ty) in [0, 1)."""
   fx = gx - 0.5
   fy = gy - 0.5
   ix = int(wp.floor(fx))
   iy = int(wp.floor(fy))
-  tx = fx - float(ix)
-  ty = fy - float(iy)
-  h = logodds.shape[1]
-  w = logodds.shape[2]
-  if ix < 0 or iy < 0 or ix + 1 >= w or iy + 1 >= h:
+  return ix, iy, fx - float(ix), fy - float(iy)
+
+
+@wp.func
+def occupancy(logodds: wp.array3d[float], e: int, gx: float, gy: float) -> float:
+  """Bilinear occupancy probability at grid coordinates (gx, gy) in cells (cell centres at
+  integer + 0.5); 0.5 outside the grid."""
+  ix, iy, tx, ty = _bilinear_cell(gx, gy)
+  if ix < 0 or iy < 0 or ix + 1 >= logodds.shape[2] or iy + 1 >= logodds.shape[1]:
     return 0.5
   p00 = 1.0 / (1.0 + wp.exp(-logodds[e, iy, ix]))
   p01 = 1.0 / (1.0 + wp.exp(-logodds[e, iy, ix + 1]))
@@ -288,15 +292,8 @@ def occupancy_gradient(logodds: wp.array3d[float], e: int, gx: float, gy: float)
   zero outside the grid and where one of the four cells is unknown (|l| <= 0.1). The edge between a
   mapped wall and the unmapped cells beyond its end, or between wall cells of different evidence,
   is no wall: in a corridor it would pretend to observe the along-corridor position."""
-  fx = gx - 0.5
-  fy = gy - 0.5
-  ix = int(wp.floor(fx))
-  iy = int(wp.floor(fy))
-  tx = fx - float(ix)
-  ty = fy - float(iy)
-  h = logodds.shape[1]
-  w = logodds.shape[2]
-  if ix < 0 or iy < 0 or ix + 1 >= w or iy + 1 >= h:
+  ix, iy, tx, ty = _bilinear_cell(gx, gy)
+  if ix < 0 or iy < 0 or ix + 1 >= logodds.shape[2] or iy + 1 >= logodds.shape[1]:
     return wp.vec2(0.0, 0.0)
   l00 = logodds[e, iy, ix]
   l01 = logodds[e, iy, ix + 1]

@@ -21,6 +21,11 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
   "maze2mjcf": ("aslam.scenes.cli", "maze2mjcf", "Maze layout JSON -> MJCF scenes."),
   "procgen": ("aslam.scenes.cli", "procgen", "Procedural layouts (train or held-out test seeds) -> a layout JSON (and MJCF, PNG)."),
   "train": ("aslam.rl.train", "train", "Train an Active-SLAM policy (PPO + GRU, rsl-rl); checkpoints and tensorboard in runs/<name>/."),
+  "imitate": (
+    "aslam.imitate",
+    "imitate",
+    "DAgger imitation of the frontier explorer by the map policy (--variant map); writes a checkpoint that aslam train --resume fine-tunes.",
+  ),
   "play": ("aslam.eval.play", "play", "Roll out a checkpoint: PNG of the SLAM map with true and estimated trajectories; optional viewer / MP4."),
   "export": ("aslam.rl.export", "export", "Export a checkpoint's recurrent actor to ONNX and TorchScript (hidden state as input/output)."),
   "finetune": ("aslam.bridge.finetune", "finetune", "Fine-tune a trained policy against an external SLAM through the training bridge."),

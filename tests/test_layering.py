@@ -21,7 +21,7 @@ LEVELS = [
   {"env"},
   {"rl"},
   {"agents"},
-  {"validate", "bridge", "ros2", "soak", "perf"},
+  {"validate", "bridge", "ros2", "soak", "perf", "imitate"},
   {"eval"},
   {"demo", "bench", "cli", "__main__", "__init__"},
 ]

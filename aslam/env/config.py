@@ -8,13 +8,14 @@ from typing import Annotated, Literal
 import torch
 import tyro
 
+from aslam.env.map_obs import MapObsConfig
 from aslam.reward import RewardConfig
 from aslam.sim import SimConfig
 from aslam.slam import SlamConfig
 from aslam.slam.toy import ToySlamConfig
 from aslam.uncertainty import UncertaintyConfig
 
-__all__ = ["ActionConfig", "CurriculumConfig", "EnvConfig", "action_to_command", "obs_dim"]
+__all__ = ["ActionConfig", "CurriculumConfig", "EnvConfig", "action_to_command", "obs_dim", "map_obs_shape"]
 
 
 @dataclass(frozen=True)
@@ -80,8 +81,12 @@ class EnvConfig:
   """Reward constants."""
   action: ActionConfig = field(default_factory=ActionConfig)
   """Action squashing into (v, w)."""
-  variant: Annotated[Literal["uncertainty", "exploratory"], tyro.conf.arg(prefix_name=False)] = "uncertainty"
-  """'uncertainty': U_t in the observation and the U reward terms; 'exploratory': neither, I = 1."""
+  variant: Annotated[Literal["uncertainty", "exploratory", "map"], tyro.conf.arg(prefix_name=False)] = "uncertainty"
+  """'uncertainty': U_t in the observation and the U reward terms; 'exploratory': neither, I = 1;
+  'map': the uncertainty variant's observation and reward plus the 'map' group, egocentric crops of
+  the robot's own SLAM map (``map_obs``; needs the Warp SLAM)."""
+  map_obs: MapObsConfig = field(default_factory=MapObsConfig)
+  """The map variant's crops (aslam.env.map_obs); unused by the other variants."""
   episode_length: int = 2048
   """Steps after which an episode times out (time_outs set, bootstrapped by PPO)."""
   collision_range: float = 0.3
@@ -111,8 +116,10 @@ class EnvConfig:
   """Easy -> hard layouts over training (scene 'procedural' only)."""
 
   def __post_init__(self) -> None:
-    if self.variant not in ("uncertainty", "exploratory"):
-      raise ValueError(f"variant must be 'uncertainty' or 'exploratory', got {self.variant!r}")
+    if self.variant not in ("uncertainty", "exploratory", "map"):
+      raise ValueError(f"variant must be 'uncertainty', 'exploratory' or 'map', got {self.variant!r}")
+    if self.variant == "map" and self.slam != "warp":
+      raise ValueError("variant 'map' needs the Warp SLAM's map (slam='warp'); the toy backend keeps none")
     if self.slam not in ("warp", "toy"):
       raise ValueError(f"slam must be 'warp' or 'toy', got {self.slam!r}")
     if self.action.mode not in ("tanh", "clip"):
@@ -124,9 +131,22 @@ class EnvConfig:
 
   @property
   def use_uncertainty(self) -> bool:
-    return self.variant == "uncertainty"
+    """U_t in the observation and the reward: the uncertainty and map variants."""
+    return self.variant in ("uncertainty", "map")
+
+  @property
+  def use_map(self) -> bool:
+    """The 'map' observation group (egocentric SLAM-map crops)."""
+    return self.variant == "map"
 
 
 def obs_dim(cfg: EnvConfig) -> int:
   """Size of the 'policy' observation: n_beams + yaw (+ U in the uncertainty variant)."""
   return cfg.sim.lidar.n_beams + 1 + int(cfg.use_uncertainty)
+
+
+def map_obs_shape(cfg: EnvConfig) -> tuple[int, int, int] | None:
+  """(C, H, W) of the 'map' observation group, None without it."""
+  from aslam.env.map_obs import map_shape
+
+  return map_shape(cfg.map_obs) if cfg.use_map else None

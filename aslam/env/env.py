@@ -11,8 +11,10 @@ One ``step(actions)`` for all N envs, on the sim's device, with no host synchron
    visited cells, U), and the observation of the (possibly new) state is returned.
 
 Observation groups (a TensorDict): ``policy`` = [ranges (n_beams), yaw, U_t] (130 values;
-129 without U in the exploratory variant) and, with ``privileged_critic``, ``privileged`` =
-[pose error dx, dy, dyaw in the estimate's frame, U_t, t / episode_length].
+129 without U in the exploratory variant); in the map variant ``map`` = (C, S, S) uint8 egocentric
+crops of the SLAM's own map at two scales (``aslam.env.map_obs.map_crops``); with
+``privileged_critic``, ``privileged`` = [pose error dx, dy, dyaw in the estimate's frame, U_t,
+t / episode_length].
 
 Logging: ``extras['log']`` holds per-step 0-d device tensors (U statistics, SLAM pose error),
 averaged over steps by the rsl-rl logger; episode statistics (each reward term's episode
@@ -31,12 +33,13 @@ from rsl_rl.env import VecEnv
 from tensordict import TensorDict
 
 from aslam.env.config import EnvConfig, action_to_command, obs_dim
+from aslam.env.map_obs import VisitedGrid, map_crops
 from aslam.env.visited import VisitedCells
 from aslam.reward import REWARD_TERMS, cell_increment, compute_reward
 from aslam.se2 import wrap
 from aslam.sim import BatchSim, SpawnError
 from aslam.sim.clearance import clearance, lidar_positions, obstacle_segments
-from aslam.slam import SlamBackend, WarpSlam
+from aslam.slam import MapBackend, SlamBackend, WarpSlam
 from aslam.slam.toy import GroundTruthNoiseSlam
 from aslam.uncertainty import UncertaintySignal
 
@@ -130,6 +133,12 @@ class ActiveSlamEnv(VecEnv):
     self.n_beams = self.sim.cfg.lidar.n_beams
     self.obs_dim = obs_dim(cfg)
     self.privileged_dim = 5 if cfg.privileged_critic else 0
+    self.est_visited: VisitedGrid | None = None
+    """The map variant: cells the *estimated* position passed through, on the SLAM grid."""
+    if cfg.use_map:
+      if not isinstance(self.slam, MapBackend):
+        raise ValueError(f"variant 'map' needs a SLAM backend with a log-odds map (the Warp SLAM), got {type(self.slam).__name__}")
+      self.est_visited = VisitedGrid(n, tuple(self.slam.logodds.shape[1:]), tuple(self.slam.grid_origin), self.slam.resolution, dev)
 
     # per-env state, allocated once
     self.episode_length_buf = torch.zeros(n, dtype=torch.long, device=dev)
@@ -340,6 +349,8 @@ class ActiveSlamEnv(VecEnv):
     if self.cfg.uncertainty.mode != "fixed":
       self.uncertainty.reset(mask)
     self.visited.reset(mask, start)
+    if self.est_visited is not None:
+      self.est_visited.reset(mask)
     m = mask
     self.episode_length_buf.masked_fill_(m, 0)
     self.u.masked_fill_(m, self.cfg.u_at_reset)
@@ -357,6 +368,10 @@ class ActiveSlamEnv(VecEnv):
     """A fresh TensorDict (rsl-rl keeps a reference to it across the next step)."""
     sim = self.sim
     groups = {"policy": policy_observation(sim.ranges, sim.imu[:, 0], self.u if self.cfg.use_uncertainty else None)}
+    if self.est_visited is not None:
+      self.est_visited.mark(self.est_pose)
+      slam = self.slam
+      groups["map"] = map_crops(slam.logodds, slam.grid_origin, slam.resolution, self.est_pose, self.cfg.map_obs, self.est_visited.cells)
     if self.cfg.privileged_critic:
       est, true = self.est_pose, sim.pose
       c, s = torch.cos(est[:, 2]), torch.sin(est[:, 2])

@@ -40,6 +40,18 @@ class PolicyConfig:
   """Running mean / sd normalization of the observations (part of the exported actor)."""
   critic_recurrent: bool = True
   """The critic has its own recurrent layer (False: an MLP critic)."""
+  cnn_channels: tuple[int, ...] = (16, 32, 32)
+  """Map variant: output channels of the map encoder's convolutions (rsl-rl's CNN, ELU)."""
+  cnn_kernels: tuple[int, ...] = (5, 3, 3)
+  """Map variant: kernel size of each convolution."""
+  cnn_strides: tuple[int, ...] = (2, 2, 2)
+  """Map variant: stride of each convolution (32 x 32 crops -> 32 x 2 x 2 = 128 features)."""
+
+  def __post_init__(self) -> None:
+    if not (len(self.cnn_channels) == len(self.cnn_kernels) == len(self.cnn_strides) >= 1):
+      raise ValueError(
+        f"policy.cnn_channels, cnn_kernels and cnn_strides need one entry per layer, got {self.cnn_channels}, {self.cnn_kernels}, {self.cnn_strides}"
+      )
 
 
 @dataclass(frozen=True)
@@ -137,8 +149,15 @@ class RunConfig:
   """Run folder name; empty: <date>_<time>_<scene>_<variant> (fine-tune: <date>_<time>_finetune_<external>)."""
   init_at_random_ep_len: bool = True
   """Start the first episodes at random lengths so that time-outs do not all fall on one step."""
+  critic_warmup_iterations: int = 0
+  """The first this many iterations of this invocation update the critic only (the actor, its action
+  sd and its observation normalizer stay as loaded): the value-function warm-up of a policy that
+  comes from imitation (``aslam imitate``), so that the first policy updates see a trained critic's
+  advantages, not a random one's."""
 
   def __post_init__(self) -> None:
+    if self.critic_warmup_iterations < 0:
+      raise ValueError(f"critic_warmup_iterations must be >= 0, got {self.critic_warmup_iterations}")
     if self.iterations < 1 or self.steps_per_env < 1 or self.save_interval < 1:
       raise ValueError(f"iterations, steps_per_env and save_interval must be >= 1, got {self.iterations}, {self.steps_per_env}, {self.save_interval}")
     if not self.time_limit_min >= 0:
@@ -253,14 +272,28 @@ def rsl_rl_cfg(cfg: TrainConfig, privileged: bool) -> dict[str, Any]:
   }
   rnn = {"rnn_type": p.rnn_type, "rnn_hidden_dim": p.rnn_hidden_dim, "rnn_num_layers": p.rnn_num_layers}
   rnn_class = "aslam.rl.models:RNNModel"  # rsl-rl's RNNModel with a sync-free episode reset
+  groups = ["policy"]
+  if cfg.env.use_map:  # the map crops through a CNN encoder into the GRU (aslam.rl.models.MapRNNModel)
+    rnn_class = "aslam.rl.models:MapRNNModel"
+    groups = ["policy", "map"]
+    rnn["cnn_cfg"] = {
+      "output_channels": list(p.cnn_channels),
+      "kernel_size": list(p.cnn_kernels),
+      "stride": list(p.cnn_strides),
+      "activation": p.activation,
+    }
   actor = {
     "class_name": rnn_class,
     **common,
     **rnn,
     "distribution_cfg": {"class_name": "GaussianDistribution", "init_std": p.init_std, "std_type": "scalar"},
   }
+  if not p.critic_recurrent and cfg.env.use_map:
+    raise ValueError("the map variant needs a recurrent critic (policy.critic_recurrent): its map encoder lives in the recurrent model")
   critic = {"class_name": rnn_class, **common, **rnn} if p.critic_recurrent else {"class_name": "MLPModel", **common}
   f = cfg.fast
+  if cfg.env.use_map and (f.sync_free_update or f.graph_policy):
+    raise ValueError("fast.sync_free_update and fast.graph_policy do not support the map variant's 2D observations yet")
   algorithm: dict[str, Any] = {"class_name": "PPO"}
   if f.sync_free_update or f.graph_policy:
     algorithm = {"class_name": "aslam.rl.fast:FastPPO", "sync_free_update": f.sync_free_update, "packed_gru": f.packed_gru}
@@ -270,7 +303,7 @@ def rsl_rl_cfg(cfg: TrainConfig, privileged: bool) -> dict[str, Any]:
     "torch_compile_mode": f.compile or None,
     "num_steps_per_env": run.steps_per_env,
     "save_interval": run.save_interval,
-    "obs_groups": {"actor": ["policy"], "critic": ["policy", "privileged"] if privileged else ["policy"]},
+    "obs_groups": {"actor": groups, "critic": [*groups, "privileged"] if privileged else groups},
     "check_for_nan": True,
     "logger": "tensorboard",
     "run_name": run.run_name,

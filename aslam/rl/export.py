@@ -71,6 +71,17 @@ class ExportedActor(nn.Module):
     return torch.zeros(self.num_layers, batch, self.hidden_size)
 
 
+def _obs_shape(d) -> tuple[int, ...]:
+  """An observation group's stored size: an int (a 1D group) or [C, H, W] (a 2D one)."""
+  if isinstance(d, bool):
+    raise TypeError(f"observation size {d!r}")
+  if isinstance(d, int):
+    return (d,)
+  if isinstance(d, (list, tuple)) and len(d) == 3 and all(isinstance(x, int) and not isinstance(x, bool) for x in d):
+    return tuple(d)
+  raise TypeError(f"observation size {d!r}: expected an int or [C, H, W]")
+
+
 def load_policy(checkpoint: str | Path, device: str | torch.device = "cpu") -> tuple[nn.Module, TrainConfig, dict[str, Any]]:
   """The actor (an rsl-rl RNNModel in eval mode), the run's TrainConfig and the checkpoint infos."""
   path = find_checkpoint(str(checkpoint))
@@ -80,14 +91,31 @@ def load_policy(checkpoint: str | Path, device: str | torch.device = "cpu") -> t
     raise CheckpointError(f"{path} is not an aslam checkpoint (no config / obs_dims in its infos)")
   try:
     cfg = from_dict(TrainConfig, infos["config"])
-    dims = {str(k): int(d) for k, d in infos["obs_dims"].items()}
+    dims = {str(k): _obs_shape(d) for k, d in infos["obs_dims"].items()}
   except (TypeError, ValueError, KeyError, AttributeError) as e:
     raise CheckpointError(f"{path}: its stored configuration does not fit this aslam ({type(e).__name__}: {e})") from None
   # the architecture comes from the (untrusted) file: bound it before anything is allocated
-  sizes = [cfg.policy.rnn_hidden_dim, cfg.policy.rnn_num_layers, *cfg.policy.hidden_dims, *dims.values()]
-  if not all(isinstance(x, int) and 1 <= x <= MAX_LAYER_SIZE for x in sizes) or len(cfg.policy.hidden_dims) > 16:
-    raise CheckpointError(f"{path}: its stored architecture is implausible (layer sizes {sizes}; at most {MAX_LAYER_SIZE} each, 16 MLP layers)")
-  obs = TensorDict({k: torch.zeros(1, d, device=device) for k, d in dims.items()}, batch_size=[1], device=device)
+  p = cfg.policy
+  sizes = [
+    p.rnn_hidden_dim,
+    p.rnn_num_layers,
+    *p.hidden_dims,
+    *(x for d in dims.values() for x in d),
+    *p.cnn_channels,
+    *p.cnn_kernels,
+    *p.cnn_strides,
+  ]
+  if not all(isinstance(x, int) and 1 <= x <= MAX_LAYER_SIZE for x in sizes) or len(p.hidden_dims) > 16 or len(p.cnn_channels) > 16:
+    raise CheckpointError(
+      f"{path}: its stored architecture is implausible (layer sizes {sizes}; at most {MAX_LAYER_SIZE} each, 16 MLP or CNN layers)"
+    )
+  if any(len(d) == 3 and d[0] * d[1] * d[2] > MAX_LAYER_SIZE * 64 for d in dims.values()):
+    raise CheckpointError(f"{path}: its stored map observation is implausibly large ({dims})")
+  obs = TensorDict(
+    {k: torch.zeros(1, *d, device=device, dtype=torch.uint8 if len(d) == 3 else torch.float32) for k, d in dims.items()},
+    batch_size=[1],
+    device=device,
+  )
   tcfg = rsl_rl_cfg(cfg, privileged="privileged" in dims)
   actor_class, actor_cfg = resolve_class(tcfg["actor"])
   actor = actor_class(obs, tcfg["obs_groups"], "actor", 2, **actor_cfg).to(device)

@@ -125,6 +125,8 @@ class AslamRunner(OnPolicyRunner):
     """The last iteration's logged scalars (tensorboard tag -> value)."""
     self.timings: dict[str, float] = {}
     """With ``learn(profile=True)``: seconds per stage summed over the iterations of the call."""
+    self.critic_warmup_iterations = 0
+    """The first this many iterations of each ``learn`` call update the critic only (``RunConfig.critic_warmup_iterations``)."""
 
   # --- the loop -----------------------------------------------------------------------------
 
@@ -235,7 +237,8 @@ class AslamRunner(OnPolicyRunner):
         self._check_rollout()
       _sync(self.device)
       t1 = time.perf_counter()
-      loss_dict = alg.update()
+      warmup = it - start_it < self.critic_warmup_iterations
+      loss_dict = self._critic_only_update() if warmup else alg.update()
       if ps is not None:
         ps.after_update()
       _sync(self.device)
@@ -270,6 +273,24 @@ class AslamRunner(OnPolicyRunner):
       if saved_at != self.current_learning_iteration:
         self.save(os.path.join(self.logger.log_dir, f"model_{self.current_learning_iteration}.pt"))
       writer.flush()
+
+  def _critic_only_update(self) -> dict:
+    """PPO's update with the actor frozen: its parameters (the action sd included) get no gradient, so
+    Adam leaves them alone, and its observation normalizer is put back as it was; the critic learns
+    from the same mini-batches and returns as in a normal update."""
+    actor = self.alg.actor
+    params = [p for p in actor.parameters() if p.requires_grad]
+    norm = {k: v.clone() for k, v in actor.state_dict().items() if "normalizer" in k}
+    for p in params:
+      p.requires_grad_(False)
+    try:
+      loss = self.alg.update()
+    finally:
+      for p in params:
+        p.requires_grad_(True)
+      if norm:
+        actor.load_state_dict(norm, strict=False)
+    return loss
 
   def capture_errors(self) -> dict[str, str]:
     """Why a graphed rollout part ('graph_policy', 'graph_env') fell back to eager steps, for the parts built so far."""

@@ -19,6 +19,7 @@ import torch
 import tyro
 
 from aslam.env import ActiveSlamEnv
+from aslam.env.config import map_obs_shape
 from aslam.rl.checkpoint import load_checkpoint
 from aslam.rl.config import TrainConfig, from_dict, resolve, rsl_rl_cfg, to_dict
 from aslam.rl.runner import AslamRunner, find_checkpoint
@@ -28,7 +29,10 @@ __all__ = ["train", "build", "benchmark_throughput", "format_benchmark", "checkp
 
 def checkpoint_infos(cfg: TrainConfig, env: ActiveSlamEnv) -> dict[str, Any]:
   """What every checkpoint carries besides the weights: the resolved config and observation sizes."""
-  dims = {"policy": env.obs_dim}
+  dims: dict[str, Any] = {"policy": env.obs_dim}
+  shape = map_obs_shape(cfg.env)
+  if shape is not None:
+    dims["map"] = list(shape)
   if env.privileged_dim:
     dims["privileged"] = env.privileged_dim
   return {"config": to_dict(cfg), "obs_dims": dims, "format": "aslam-ppo-1"}
@@ -116,6 +120,9 @@ def train(cfg: Annotated[TrainConfig, tyro.conf.arg(name="")]) -> Path | None:
   if run.stop_at > 0:
     left = run.stop_at - time.time()
     limit = left if limit is None else min(limit, left)
+  runner.critic_warmup_iterations = run.critic_warmup_iterations
+  if run.critic_warmup_iterations:
+    print(f"critic warm-up: the first {run.critic_warmup_iterations} iterations update the critic only")
   runner.learn(run.iterations, init_at_random_ep_len=run.init_at_random_ep_len and ckpt is None, time_limit_s=limit)
   return run_dir
 

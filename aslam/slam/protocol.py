@@ -50,6 +50,8 @@ class MapBackend(SlamBackend, Protocol):
 
   logodds: torch.Tensor
   """(N, H, W) log-odds occupancy of each env's map, row 0 at the bottom."""
+  grid_origin: tuple[float, float]
+  """(x, y) of the grid's lower-left corner (m): cell (r, c) is centred at origin + (c + 0.5, r + 0.5) * resolution."""
 
   @property
   def grid_extent(self) -> tuple[float, float, float, float]:

@@ -1,0 +1,87 @@
+"""aslam imitate: DAgger of the frontier explorer by the map policy, a tiny version of the CPU recipe."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import pytest
+import torch
+
+from aslam.agents import FrontierAgent
+from aslam.env import ActiveSlamEnv
+from aslam.env.config import EnvConfig
+from aslam.imitate import DaggerConfig, ImitateConfig, bc_loss, command_target, imitate, label_rollout
+from aslam.rl.export import load_policy
+from aslam.sim import SimConfig
+
+
+def test_command_target_is_the_action_box_scaled():
+  from aslam.env.config import ActionConfig
+
+  a = ActionConfig()
+  cmd = torch.tensor([[0.0, -1.0], [0.4, 1.0], [0.2, 0.25]])
+  torch.testing.assert_close(command_target(cmd, a), torch.tensor([[-1.0, -1.0], [1.0, 1.0], [0.0, 0.25]]))
+
+
+def test_config_is_checked():
+  with pytest.raises(ValueError, match="multiple"):
+    DaggerConfig(episode_steps=100, steps_per_iter=32)
+  with pytest.raises(ValueError, match="beta_end"):
+    DaggerConfig(beta_end=1.5)
+  with pytest.raises(ValueError, match="map variant"):
+    ImitateConfig(env=EnvConfig(variant="uncertainty"))
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+  root = tmp_path_factory.mktemp("imitate")
+  cfg = ImitateConfig(
+    dagger=DaggerConfig(
+      iterations=10, steps_per_iter=8, episode_steps=40, segment_steps=8, beta_iterations=6, beta_end=0.5, updates_per_iter=6, learning_rate=2e-3
+    ),
+    env=dataclasses.replace(ImitateConfig().env, sim=SimConfig(scene="procedural", num_envs=4, seed=3, device="cpu")),
+    log_root=str(root),
+    run_name="tiny",
+    save_interval=100,
+  )
+  return imitate(cfg), cfg
+
+
+@pytest.mark.slow
+def test_tiny_recipe_loss_falls_and_beats_a_constant_on_held_out_states(tiny_run):
+  run_dir, cfg = tiny_run
+  log = json.loads((run_dir / "imitate_log.json").read_text())["iterations"]
+  assert len(log) == cfg.dagger.iterations
+  first = sum(r["loss"] for r in log[:3]) / 3
+  last = sum(r["loss"] for r in log[-3:]) / 3
+  assert last < 0.8 * first, (first, last)
+  # held-out states: other layouts (another seed), driven by the expert, labelled by it
+  actor, tcfg, _ = load_policy(run_dir / "model_0.pt")
+  env = ActiveSlamEnv(dataclasses.replace(tcfg.env, sim=dataclasses.replace(tcfg.env.sim, seed=99, num_envs=4), auto_reset=False))
+  chunk = label_rollout(env, FrontierAgent(cfg.expert), actor, steps=24)
+  with torch.no_grad():
+    learner, _ = bc_loss(actor, chunk, tcfg.env.action)
+  v = chunk.valid
+  best_const = chunk.target[v].mean(0)  # the best constant policy on these very states
+  const = ((chunk.target[v] - best_const) ** 2).sum(-1).mean()
+  assert float(learner) < float(const), (float(learner), float(const))
+
+
+@pytest.mark.slow
+def test_the_checkpoint_fine_tunes_with_ppo_and_a_critic_warm_up(tiny_run, tmp_path):
+  """aslam train --resume on the imitation checkpoint: the warm-up iteration changes the critic only."""
+  from aslam.rl.checkpoint import load_checkpoint
+  from aslam.rl.config import RunConfig, TrainConfig, resolve
+  from aslam.rl.train import train
+
+  run_dir, cfg = tiny_run
+  before = load_checkpoint(run_dir / "model_0.pt")
+  env = dataclasses.replace(cfg.env, sim=dataclasses.replace(cfg.env.sim, num_envs=4, device="cpu"))
+  tcfg = TrainConfig(run=RunConfig(iterations=1, steps_per_env=8, critic_warmup_iterations=1, log_root=str(tmp_path)), resume=str(run_dir), env=env)
+  out = train(resolve(tcfg))
+  after = load_checkpoint(out / "model_1.pt")
+  assert after["iter"] == 1
+  for k, v in before["actor_state_dict"].items():
+    assert torch.equal(v, after["actor_state_dict"][k]), k
+  assert any(not torch.equal(v, after["critic_state_dict"][k]) for k, v in before["critic_state_dict"].items())

@@ -17,13 +17,16 @@ gradient steps on chunks drawn from the last ``buffer_chunks`` (the aggregated D
 newest chunk always first). A chunk is replayed through the GRU from the learner's hidden state at
 its start (truncated back-propagation through ``steps_per_iter`` steps); episodes are multiples of
 chunks, so no chunk crosses a reset. The loss is on the actor's mean action mapped to (v, w) by the
-training action mapping and scaled to the action box, against the expert's command scaled the same:
+training action space (the Gaussian's mean a, before the tanh mapping), against the raw action that
+gives the expert's command:
 
-    u(a) = [2 v(a) / v_max - 1, w(a) / w_max] in [-1, 1]^2,   L = mean_valid |u(a) - u(expert)|^2_W
+    u = [2 v / v_max - 1, w / w_max] in [-1, 1]^2 (the command scaled to the box),
+    L = mean_valid |a - atanh(clip(u_expert, +-target_clip))|^2_W,   W = diag(1, w_weight)
 
-with W = diag(1, w_weight) and the expert's scaled command clipped to +-target_clip (its commands
-sit mostly on the box's edges, which tanh reaches only at infinity). The observation normalizer is
-updated from every chunk.
+The expert's commands sit mostly on the box's edges (stop, full speed, full turn), which tanh reaches
+only at an infinite action: clipped at 0.9 the targets stay finite, and an error in the raw action
+space keeps its gradient where tanh saturates (an error on tanh(a) instead let the first updates
+saturate the actor for good). The observation normalizer is updated from every chunk.
 
 The output is an ordinary ``aslam train`` checkpoint (``model_<k>.pt``, k = 0 PPO iterations: actor
 trained, critic and optimizer fresh) in ``<log_root>/<run_name>/``, with ``config.json`` and
@@ -53,12 +56,13 @@ from tensordict import TensorDict
 from aslam.agents import FrontierAgent, FrontierConfig
 from aslam.env import ActiveSlamEnv
 from aslam.env.config import ActionConfig, EnvConfig, action_to_command
+from aslam.rl.checkpoint import load_checkpoint
 from aslam.rl.config import PolicyConfig, PPOConfig, RunConfig, TrainConfig, resolve, rsl_rl_cfg, to_dict
 from aslam.rl.runner import AslamRunner
 from aslam.rl.train import checkpoint_infos
 from aslam.sim import SimConfig
 
-__all__ = ["DaggerConfig", "ImitateConfig", "imitate", "command_target", "bc_loss", "label_rollout", "Chunk"]
+__all__ = ["DaggerConfig", "ImitateConfig", "imitate", "command_target", "bc_loss", "action_target", "label_rollout", "Chunk"]
 
 
 @dataclass(frozen=True)
@@ -88,9 +92,8 @@ class DaggerConfig:
   w_weight: float = 1.0
   """Weight of the turn-rate error against the speed error."""
   target_clip: float = 0.9
-  """Scaled expert commands are clipped to [-target_clip, target_clip]: the frontier explorer mostly
-  commands the box's edges (stop, full speed, full turn), which the tanh mapping reaches only at an
-  infinite action; clipped targets keep the optimum finite and the gradients alive."""
+  """Scaled expert commands are clipped to [-target_clip, target_clip] before their inverse mapping: the
+  frontier explorer mostly commands the box's edges, which tanh reaches only at an infinite action."""
   max_grad_norm: float = 1.0
   """Gradient norm clip."""
   agree_v: float = 0.1
@@ -148,6 +151,11 @@ class ImitateConfig:
   """Write a checkpoint every this many iterations (and at the end)."""
   time_limit_min: float = 0.0
   """Stop (checkpointing) before an iteration that would end past this many minutes; 0: none."""
+  stop_at: float = 0.0
+  """Unix time (s) by which the run must have stopped (checkpointing as at the end); 0: none (tools/gpu/map.sh)."""
+  resume: bool = False
+  """Continue the DAgger of ``run_name``: its model_0.pt's actor (normalizer included) and iteration count;
+  the optimizer and the aggregated dataset start empty, beta goes on from that iteration."""
 
   def __post_init__(self) -> None:
     if self.env.variant != "map":
@@ -177,14 +185,22 @@ class Chunk:
   """(layers, N, H) the learner's GRU state at the chunk's first step (zero at an episode start)."""
 
 
-def bc_loss(actor, chunk: Chunk, action: ActionConfig, w_weight: float = 1.0, target_clip: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
-  """(loss, scaled learner commands (T, N, 2)) of ``actor`` replayed over ``chunk`` (see the module
-  docstring), the targets clipped to +-``target_clip``."""
+def action_target(target: torch.Tensor, action: ActionConfig, clip: float) -> torch.Tensor:
+  """The raw action whose command is the scaled ``target`` clipped to +-``clip``: atanh for the tanh
+  mapping, the value itself for 'clip' (the inverse of ``action_to_command`` on the open box)."""
+  t = target.clamp(-clip, clip)
+  return torch.atanh(t) if action.mode == "tanh" else t
+
+
+def bc_loss(actor, chunk: Chunk, action: ActionConfig, w_weight: float = 1.0, target_clip: float = 0.9) -> tuple[torch.Tensor, torch.Tensor]:
+  """(loss, scaled learner commands (T, N, 2)) of ``actor`` replayed over ``chunk``: the squared error of
+  the actor's mean action against ``action_target`` of the expert's command, in the training action
+  space (see the module docstring), averaged over the valid steps."""
   t, n = chunk.valid.shape
   masks = torch.ones((t, n), dtype=torch.bool, device=chunk.valid.device)
   mean = actor(chunk.obs, masks=masks, hidden_state=chunk.hidden)  # (T, N, 2) raw Gaussian means
   u = command_target(action_to_command(mean.reshape(-1, 2), action), action).view(t, n, 2)
-  err = (u - chunk.target.clamp(-target_clip, target_clip)).square()
+  err = (mean - action_target(chunk.target, action, target_clip)).square()
   per = err[..., 0] + w_weight * err[..., 1]
   valid = chunk.valid.float()
   return (per * valid).sum() / valid.sum().clamp_min(1.0), u
@@ -228,8 +244,10 @@ def imitate(cfg: Annotated[ImitateConfig, tyro.conf.arg(name="")]) -> Path:
   d = cfg.dagger
   name = cfg.run_name or f"{datetime.datetime.now():%Y-%m-%d_%H-%M-%S}_imitate_{Path(cfg.env.sim.scene).stem}"
   run_dir = Path(cfg.log_root) / name
-  if run_dir.exists() and any(run_dir.glob("model_*.pt")):
-    raise FileExistsError(f"run folder {run_dir} already holds checkpoints: pick another --run-name")
+  if cfg.resume and not (run_dir / "model_0.pt").is_file():
+    raise FileNotFoundError(f"--resume: no imitation checkpoint {run_dir / 'model_0.pt'} (pass the --run-name of an aslam imitate run)")
+  if not cfg.resume and run_dir.exists() and any(run_dir.glob("model_*.pt")):
+    raise FileExistsError(f"run folder {run_dir} already holds checkpoints: pick another --run-name, or --resume it")
   check_writable(run_dir, "run folder")
   tcfg = resolve(_train_config(cfg, name))
   torch.manual_seed(tcfg.seed)
@@ -244,6 +262,12 @@ def imitate(cfg: Annotated[ImitateConfig, tyro.conf.arg(name="")]) -> Path:
     f"run folder {run_dir} | {env.num_envs} envs on {env.device} | scene {tcfg.scene} | DAgger x {d.iterations} iterations of {d.steps_per_iter} steps"
   )
   actor = runner.alg.actor
+  first = 0
+  if cfg.resume:
+    runner.load(str(run_dir / "model_0.pt"), load_cfg={"actor": True})
+    prior = load_checkpoint(run_dir / "model_0.pt").get("infos", {}).get("imitate") or {}
+    first = int(prior.get("iteration", 0)) if isinstance(prior, dict) else 0
+    print(f"resumed the DAgger of {run_dir} after iteration {first}")
   groups = list(actor.obs_groups) + list(actor.obs_groups_2d)
   opt = torch.optim.Adam(actor.parameters(), lr=d.learning_rate)
   expert = FrontierAgent(cfg.expert)
@@ -253,13 +277,18 @@ def imitate(cfg: Annotated[ImitateConfig, tyro.conf.arg(name="")]) -> Path:
   gen.manual_seed(tcfg.seed + 4049)
   writer = SummaryWriter(log_dir=str(run_dir))
   buffer: list[Chunk] = []
-  history: list[dict] = []
+  log_path = run_dir / "imitate_log.json"
+  history: list[dict] = json.loads(log_path.read_text()).get("iterations", []) if cfg.resume and log_path.is_file() else []
   ep = _Episode(env, expert, actor, n, dev)
   start = time.perf_counter()
   limit = 60.0 * cfg.time_limit_min if cfg.time_limit_min > 0 else None
-  it = 0
+  if cfg.stop_at > 0:
+    left = cfg.stop_at - time.time()
+    limit = left if limit is None else min(limit, left)
+  it = first - 1
+  done = 0
   try:
-    for it in range(d.iterations):
+    for it in range(first, d.iterations):
       t0 = time.perf_counter()
       beta = d.beta(it)
       chunk, stats = _collect(env, expert, actor, ep, d, beta, gen, action, groups)
@@ -282,19 +311,20 @@ def imitate(cfg: Annotated[ImitateConfig, tyro.conf.arg(name="")]) -> Path:
       for k, v in stats.items():
         writer.add_scalar(f"Imitate/{k}", v, it + 1)
       history.append({"iteration": it + 1, **stats})
+      done += 1
       elapsed = time.perf_counter() - start
-      eta = elapsed / (it + 1) * (d.iterations - it - 1)
+      eta = elapsed / done * (d.iterations - it - 1)
       print(_line(it + 1, d.iterations, stats, n * d.steps_per_iter / stats["seconds"], eta), flush=True)
       if (it + 1) % cfg.save_interval == 0 and it + 1 < d.iterations:
-        _save(runner, actor, d, run_dir / "model_0.pt")
-      if limit is not None and it + 1 < d.iterations and elapsed + elapsed / (it + 1) > limit:
+        _save(runner, actor, d, run_dir / "model_0.pt", it + 1)
+      if limit is not None and it + 1 < d.iterations and elapsed + elapsed / done > limit:
         print(f"time limit of {limit:.0f} s: stopping after iteration {it + 1}")
         break
   finally:
     writer.flush()
     writer.close()
     _write_json(run_dir / "imitate_log.json", {"iterations": history})
-  _save(runner, actor, d, run_dir / "model_0.pt")
+  _save(runner, actor, d, run_dir / "model_0.pt", it + 1)
   print(f"checkpoint {run_dir / 'model_0.pt'} (DAgger, {it + 1} iterations, {(it + 1) * n * d.steps_per_iter:,} labelled env-steps)")
   print(
     f"fine-tune with PPO: aslam train --resume {run_dir} --variant map --scene {tcfg.scene} --env.privileged-critic --critic-warmup-iterations 20"
@@ -302,8 +332,10 @@ def imitate(cfg: Annotated[ImitateConfig, tyro.conf.arg(name="")]) -> Path:
   return run_dir
 
 
-def _save(runner: AslamRunner, actor, d: DaggerConfig, path: Path) -> None:
-  """The checkpoint with the Gaussian's sd set to ``final_std`` (what PPO fine-tuning explores with)."""
+def _save(runner: AslamRunner, actor, d: DaggerConfig, path: Path, iteration: int) -> None:
+  """The checkpoint after ``iteration`` DAgger iterations, with the Gaussian's sd set to ``final_std``
+  (what PPO fine-tuning explores with)."""
+  runner.infos["imitate"] = {"iteration": int(iteration)}
   dist = actor.distribution
   with torch.no_grad():
     for pname, p in dist.named_parameters():

@@ -38,7 +38,7 @@ def tiny_run(tmp_path_factory):
   root = tmp_path_factory.mktemp("imitate")
   cfg = ImitateConfig(
     dagger=DaggerConfig(
-      iterations=10, steps_per_iter=8, episode_steps=40, segment_steps=8, beta_iterations=6, beta_end=0.5, updates_per_iter=6, learning_rate=2e-3
+      iterations=10, steps_per_iter=8, episode_steps=40, segment_steps=8, beta_iterations=6, beta_end=0.5, updates_per_iter=6, learning_rate=1e-3
     ),
     env=dataclasses.replace(ImitateConfig().env, sim=SimConfig(scene="procedural", num_envs=4, seed=3, device="cpu")),
     log_root=str(root),
@@ -61,10 +61,11 @@ def test_tiny_recipe_loss_falls_and_beats_a_constant_on_held_out_states(tiny_run
   env = ActiveSlamEnv(dataclasses.replace(tcfg.env, sim=dataclasses.replace(tcfg.env.sim, seed=99, num_envs=4), auto_reset=False))
   chunk = label_rollout(env, FrontierAgent(cfg.expert), actor, steps=24)
   with torch.no_grad():
-    learner, _ = bc_loss(actor, chunk, tcfg.env.action)
+    _, u = bc_loss(actor, chunk, tcfg.env.action)
   v = chunk.valid
-  best_const = chunk.target[v].mean(0)  # the best constant policy on these very states
-  const = ((chunk.target[v] - best_const) ** 2).sum(-1).mean()
+  target = chunk.target[v].clamp(-0.9, 0.9)  # the expert's commands scaled to the action box
+  learner = ((u[v] - target) ** 2).sum(-1).mean()
+  const = ((target - target.mean(0)) ** 2).sum(-1).mean()  # the best constant policy on these very states
   assert float(learner) < float(const), (float(learner), float(const))
 
 

@@ -1,9 +1,8 @@
-"""Issue 22's GPU recipe script (tools/gpu/map.sh) end to end on the CPU at tiny sizes, with a resume on a fresh machine."""
+"""Issue 22's GPU recipe script (tools/gpu/map.sh) end to end on the CPU at tiny sizes."""
 
 from __future__ import annotations
 
 import os
-import shutil
 import subprocess
 import sys
 import tarfile
@@ -25,20 +24,15 @@ def _run(tmp: Path, cwd: Path, **env: str) -> str:
 
 
 @pytest.mark.slow
-def test_map_script_imitates_fine_tunes_resumes_and_evaluates(tmp_path: Path):
+def test_map_script_imitates_fine_tunes_and_evaluates(tmp_path: Path):
+  """One call does it all at tiny sizes: 2 DAgger iterations, 1 PPO iteration (a critic warm-up), the
+  evaluation beside the frontier explorer on a held-out layout, and the packed run for the next call
+  (the resume from a carried run is runs.sh's, tested with paper.sh)."""
   work = tmp_path / "work"
   work.mkdir()
-  # call 1: imitation only (no time left for PPO: the budget is spent)
-  log = _run(tmp_path / "a", work, IMITATE_IT="2", PPO_IT="1", MIN_S="5")
+  log = _run(tmp_path, work, IMITATE_IT="2", PPO_IT="1", MIN_S="5")
   assert "imitation: now at iteration 2" in log and "Traceback" not in log, log
-  assert "PPO: now at iteration 1" in log, log
-  packed = tmp_path / "a" / "out" / "run_map.tgz"
-  with tarfile.open(packed) as t:
+  assert "PPO: now at iteration 1" in log and "packed evaluations" in log, log
+  with tarfile.open(tmp_path / "out" / "run_map.tgz") as t:
     assert "map/model_1.pt" in t.getnames()
-  # call 2 on a fresh machine: one more PPO iteration from the carried run, then the evaluation
-  (work / ".resume").mkdir()
-  shutil.copy(packed, work / ".resume" / "map.tgz")
-  log2 = _run(tmp_path / "b", work, IMITATE_IT="2", PPO_IT="2", MIN_S="5")
-  assert "resuming from the carried checkpoint (iteration 1)" in log2 and "PPO: now at iteration 2" in log2, log2
-  assert "imitation:" not in log2 and "packed evaluations" in log2, log2
-  assert (tmp_path / "b" / "eval" / "map_procedural_test_1" / "metrics.json").is_file()
+  assert (tmp_path / "eval" / "map_procedural_test_1" / "metrics.json").is_file()

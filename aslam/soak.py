@@ -202,7 +202,8 @@ def soak(
   from aslam.sim import SimConfig
 
   t0 = time.perf_counter()
-  env = ActiveSlamEnv(EnvConfig(sim=SimConfig(scene=scene, num_envs=num_envs, device=dev, seed=seed), slam=slam))
+  # on_overflow 'raise': check() raises for every overflow, which soak_mode records (the worlds concerned still end as collisions)
+  env = ActiveSlamEnv(EnvConfig(sim=SimConfig(scene=scene, num_envs=num_envs, device=dev, seed=seed, on_overflow="raise"), slam=slam))
   stepper = GraphedEnvStep(env, capture=graph)
   print(f"  env built in {time.perf_counter() - t0:.1f} s", flush=True)
   records = []

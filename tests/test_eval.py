@@ -406,3 +406,15 @@ def test_figures_contain_data(tmp_path):
   _png_has_content(png)
   with pytest.raises(FileNotFoundError):
     plot_training((tmp_path / "nothing",))
+
+
+@pytest.mark.slow
+def test_a_random_run_into_a_wall_writes_its_results(tmp_path):
+  """Issue 25, as reported: one random run of 300 steps in env2 hits a wall (a 12-contact substep, more
+  than the old 8 per world): the evaluation finishes, writes its results and counts the collision."""
+  from aslam.cli import main
+
+  main(["eval", "--agent", "random", "--scenes", "env2", "--runs", "1", "--steps", "300", "--device", "cpu", "--out-root", str(tmp_path)])
+  data = json.loads((tmp_path / "random" / "metrics.json").read_text())
+  r = data["results"][0]
+  assert r["per_run"]["collided"] == [True] and r["per_run"]["length"][0] < 300

@@ -487,8 +487,8 @@ CORNER_POSES = np.array([[1.8, 1.3, math.pi / 4], [-1.8, -1.3, -3 * math.pi / 4]
 
 @pytest.mark.parametrize(("kw", "needle"), [({"nconmax": 1}, "contact buffer overflow"), ({"njmax": 2}, "constraint buffer overflow")])
 def test_buffer_overflow_is_reported(room, device, kw, needle):
-  """Robots pushed into corners need more contacts / rows than a tiny buffer holds: check() raises."""
-  sim = BatchSim(SimConfig(scene=str(room), num_envs=2, device=device, spawn_candidates=16, overflow_check_every=1000, **kw))
+  """on_overflow='raise': robots pushed into corners need more contacts / rows than a tiny buffer holds: check() raises."""
+  sim = BatchSim(SimConfig(scene=str(room), num_envs=2, device=device, spawn_candidates=16, overflow_check_every=1000, on_overflow="raise", **kw))
   sim.reset(torch.arange(2), t32(CORNER_POSES))
   sim.check()  # nothing has overflowed yet
   for _ in range(8):
@@ -505,11 +505,82 @@ def test_buffer_overflow_is_reported(room, device, kw, needle):
 
 def test_overflow_raises_from_step(room, device):
   """With the periodic check every 3 steps, step() itself raises once the buffer overflowed."""
-  sim = BatchSim(SimConfig(scene=str(room), num_envs=2, device=device, spawn_candidates=16, nconmax=1, overflow_check_every=3))
+  sim = BatchSim(SimConfig(scene=str(room), num_envs=2, device=device, spawn_candidates=16, nconmax=1, overflow_check_every=3, on_overflow="raise"))
   sim.reset(torch.arange(2), t32(CORNER_POSES))
   with pytest.raises(SimOverflowError):
     for _ in range(12):
       sim.step(0.4, 0.0)
+
+
+@pytest.mark.parametrize("kw", [{"nconmax": 1}, {"njmax": 2}])
+def test_a_full_buffer_ends_the_worlds_as_collisions(room, device, kw, capsys):
+  """on_overflow='collide' (the default): the same tiny buffers never stop the run; the worlds whose
+  contacts were cut read collided and overflowed, check() returns what overflowed and says it once on stderr."""
+  sim = BatchSim(SimConfig(scene=str(room), num_envs=2, device=device, spawn_candidates=16, overflow_check_every=3, **kw))
+  sim.reset(torch.arange(2), t32(CORNER_POSES))
+  flagged = np.zeros(2, dtype=bool)
+  for _ in range(12):
+    sim.step(0.4, 0.0)  # the periodic check inside step() must not raise
+    flagged |= sim.overflowed.numpy() > 0
+    assert np.all(sim.collided.numpy()[sim.overflowed.numpy() > 0] == 1), "an overflowed world reads collided"
+  assert flagged.all(), "both robots pushed into corners had contacts cut"
+  assert sim.overflow_events >= 1  # the periodic checks of steps 3, 6, ... saw it
+  err = capsys.readouterr().err
+  assert err.count("buffer overflow") == 1 and "count as collisions" in err, err
+  p = sim.pose.numpy()
+  assert np.all(np.abs(p[:, 0]) < ROOM_X + 0.1) and np.all(np.abs(p[:, 1]) < ROOM_Y + 0.1)  # still in the room
+
+
+def test_contact_budget_is_sized_from_the_scene(room, device):
+  """The room: 4 walls, at most 2 (a corner) within the robot's reach of one point; 3 robot boxes
+  x 2 walls x 8 box-box contacts = 48 per world; the walls' default condim 3 with MuJoCo's pyramidal
+  cone: 4 rows per contact. One world gets its worst case, 8 worlds the floor of 16 each."""
+  from aslam.scenes.registry import compose_scene
+  from aslam.sim.contacts import budget
+
+  mjm, robot = compose_scene(room)
+  b = budget(mjm, robot)
+  assert len(robot.collision_geoms) == 3 and len(b.obstacles) == 4
+  assert 0.12 < b.reach < 0.25 and b.nearby == 2 and b.per_world == 48
+  assert b.rows_per_contact == 4 and b.extra_rows == 0
+  assert (b.pool(1, 16), b.rows(1, 16)) == (48, 4 * 48)
+  assert (b.pool(8, 16), b.rows(8, 16)) == (128, 4 * 48)  # share 16, at least 3 floors = 48 contacts, at most the worst case
+  one = BatchSim(SimConfig(scene=str(room), num_envs=1, device=device, spawn_candidates=16))
+  assert (one.d.naconmax, one.d.njmax) == (48, 192)
+  fixed = BatchSim(SimConfig(scene=str(room), num_envs=2, device=device, spawn_candidates=16, nconmax=8, njmax=48))
+  assert (fixed.d.naconmax, fixed.d.njmax) == (16, 48)  # explicit sizes are kept
+
+
+def test_max_nearby_is_an_upper_bound():
+  """Grid bound against a brute-force count over many points: never below it, exact for separated boxes."""
+  from aslam.sim.contacts import max_nearby
+
+  boxes = np.array([[0, 0, 1, 1], [2, 0, 3, 1], [0, 2, 1, 3], [5, 5, 6, 9]], dtype=float)
+  assert max_nearby(boxes, 0.4) == 1  # gaps of 1 m: no point within 0.4 m of two boxes
+  assert max_nearby(boxes[:0], 0.4) == 0
+  rng = np.random.default_rng(0)
+  pts = rng.uniform(-1, 4, size=(20000, 2))
+  gap = np.maximum(np.maximum(boxes[None, :, :2] - pts[:, None], pts[:, None] - boxes[None, :, 2:]), 0.0)
+  for reach in (0.55, 0.8, 1.2):
+    brute = int((np.linalg.norm(gap, axis=-1) < reach).sum(1).max())
+    assert brute >= 2 and max_nearby(boxes, reach) >= brute
+
+
+@pytest.mark.parametrize("scene", ["env2"])
+def test_one_robot_pushing_a_wall_keeps_running(scene, device):
+  """Issue 25: one world driven into a wall at 0.4 m/s needed 12 contacts in a substep, more than the old
+  8 per world, and the periodic check killed the run. The budget from the scene holds them: no overflow,
+  the contact is flagged, the robot stays out of the wall."""
+  sim = BatchSim(SimConfig(scene=scene, num_envs=1, device=device, spawn_candidates=64))
+  assert sim.d.naconmax >= 12
+  sim.reset(poses=t32([[-0.34, 4.45, math.pi / 2]]))  # env2's north border: inner face at y = 4.74, front face 0.038 m ahead
+  touched = 0
+  for _ in range(sim.cfg.overflow_check_every + 5):  # past the periodic check of step 50
+    sim.step(0.4, 0.0)
+    touched += int(sim.collided[0])
+    assert float(sim.pose[0, 1]) + 0.038 < 4.74 + 0.03, "through the wall"
+  assert touched > 30 and sim.max_contacts_seen >= 12
+  assert sim.check() is None and not sim.overflowed.any()
 
 
 # --- outputs --------------------------------------------------------------------------------------

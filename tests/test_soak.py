@@ -36,7 +36,7 @@ def test_soak_reports_nan_and_overflow(tmp_path: Path, monkeypatch, capsys):
     calls["n"] += 1
     if calls["n"] == 25:
       self.u[1] = float("nan")  # a NaN in U (the next observation carries it too)
-      self.sim._overflow.assign(np.array([1, 999, 0, 0], dtype=np.int32))  # a contact buffer overflow
+      self.sim._overflow.assign(np.array([1, 999, 0, 0, 1], dtype=np.int32))  # a contact buffer overflow
     return out
 
   monkeypatch.setattr(ActiveSlamEnv, "step_rest", bad_step)

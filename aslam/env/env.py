@@ -5,8 +5,9 @@ One ``step(actions)`` for all N envs, on the sim's device, with no host synchron
 1. actions (N, 2) -> commands (v, w) (``ActionConfig``), one sim control step;
 2. SLAM step on (ranges, odometry) -> estimated poses and covariances; U_t = U(Sigma_t);
 3. visited cells from the ground-truth position -> dcells; reward (``aslam.reward``);
-4. termination: collision (min lidar range below ``collision_range`` and/or physical contact)
-   or time-out at ``episode_length`` (``extras['time_outs']``, bootstrapped by PPO);
+4. termination: collision (min lidar range below ``collision_range`` and/or physical contact,
+   or contacts cut by a full contact buffer: ``BatchSim.overflowed``) or time-out at
+   ``episode_length`` (``extras['time_outs']``, bootstrapped by PPO);
 5. episode statistics accumulated on the device, finished envs reset (spawn sampling, SLAM,
    visited cells, U), and the observation of the (possibly new) state is returned.
 
@@ -237,7 +238,7 @@ class ActiveSlamEnv(VecEnv):
     # termination and reward
     d_min = sim.min_range
     contact = sim.collided > 0
-    collided = d_min < cfg.collision_range
+    collided = (d_min < cfg.collision_range) | (sim.overflowed > 0)  # a world whose contacts a full buffer cut: a collision
     if cfg.terminate_on_contact:
       collided = collided | contact
     reward, terms = compute_reward(rc, dcells, u_prev, u, d_min, collided, cfg.use_uncertainty)

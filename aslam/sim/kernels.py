@@ -92,29 +92,65 @@ def overflow_kernel(
   # Model:
   naconmax: int,
   njmax: int,
+  reach: float,
+  robot_body: int,
+  obstacles: wp.array[int],
+  geom_aabb: wp.array3d[wp.vec3],
   # Data in:
   nacon_in: wp.array[int],
+  ncollision_in: wp.array[int],
   nefc_in: wp.array[int],
+  xpos_in: wp.array2d[wp.vec3],
+  geom_xpos_in: wp.array2d[wp.vec3],
+  geom_xmat_in: wp.array2d[wp.mat33],
   # Data out:
   overflow_out: wp.array[int],
+  overflowed_out: wp.array[int],
+  collided_out: wp.array[int],
 ):
-  """overflow_out[0] |= 1 for too many contacts, [1] = max contacts seen; [2] |= 1 for rows."""
+  """Records the substep's buffer use and flags the worlds whose contacts may have been cut.
+
+  overflow_out: [0] |= 1 for a full contact pool (contacts or broadphase pairs), [1] = most contacts
+  in one substep, [2] |= 1 for a world with more constraint rows than njmax, [3] = most rows, [4] +=
+  worlds flagged. A world is flagged (overflowed_out and collided_out set to 1) when its rows did not
+  fit, or when the pool was full while its robot was within ``reach`` of an obstacle's bounding box
+  (the pool is shared: which world's contacts were dropped is not known, so every world that could
+  have had some is flagged). The obstacle loop runs only in a substep whose pool overflowed."""
   w = wp.tid()
+  n = nacon_in[0]
+  pool = n > naconmax or ncollision_in[0] > naconmax
   if w == 0:
-    n = nacon_in[0]
     wp.atomic_max(overflow_out, 1, n)
-    if n > naconmax:
+    if pool:
       overflow_out[0] = 1
+  hit = False
   if nefc_in[w] > njmax:
     overflow_out[2] = 1
     wp.atomic_max(overflow_out, 3, nefc_in[w])
+    hit = True
+  if pool and not hit:
+    p = xpos_in[w, robot_body]
+    b = w % geom_aabb.shape[0]
+    for i in range(obstacles.shape[0]):
+      g = obstacles[i]
+      q = wp.transpose(geom_xmat_in[w, g]) * (p - geom_xpos_in[w, g]) - geom_aabb[b, g, 0]
+      h = geom_aabb[b, g, 1]
+      gap = wp.vec3(wp.max(wp.abs(q[0]) - h[0], 0.0), wp.max(wp.abs(q[1]) - h[1], 0.0), wp.max(wp.abs(q[2]) - h[2], 0.0))
+      if wp.length(gap) < reach:
+        hit = True
+        break
+  if hit:
+    overflowed_out[w] = 1
+    collided_out[w] = 1
+    wp.atomic_add(overflow_out, 4, 1)
 
 
 @wp.kernel
-def clear_step_kernel(collided_out: wp.array[int], depth_out: wp.array[float]):
+def clear_step_kernel(collided_out: wp.array[int], depth_out: wp.array[float], overflowed_out: wp.array[int]):
   w = wp.tid()
   collided_out[w] = 0
   depth_out[w] = 0.0
+  overflowed_out[w] = 0
 
 
 @wp.kernel
@@ -195,6 +231,7 @@ def reset_kernel(
   collided_out: wp.array[int],
   depth_out: wp.array[float],
   applied_out: wp.array2d[float],
+  overflowed_out: wp.array[int],
 ):
   w = wp.tid()
   if mask_in[w] == 0:
@@ -226,3 +263,4 @@ def reset_kernel(
   depth_out[w] = 0.0
   applied_out[w, 0] = 0.0
   applied_out[w, 1] = 0.0
+  overflowed_out[w] = 0

@@ -174,6 +174,18 @@ def _obstacles_2d(layout: MazeLayout, ox: float, oy: float) -> tuple[list[np.nda
   return polys, circ
 
 
+def layout_boxes(bank: LayoutBank) -> list[np.ndarray]:
+  """Per layout of ``bank``, the (G, 4) xy bounding boxes (x0, y0, x1, y1) of its obstacles in the world frame
+  (what ``aslam.sim.contacts.budget`` counts: the slots move per world)."""
+  out = []
+  for L in bank.layouts:
+    polys, circ = _obstacles_2d(L, L.arena[0] / 2, L.arena[1] / 2)
+    b = [np.concatenate([p.min(0), p.max(0)]) for p in polys]
+    b += [np.array([x - r, y - r, x + r, y + r]) for x, y, r in circ]
+    out.append(np.asarray(b, dtype=np.float64).reshape(-1, 4))
+  return out
+
+
 def obstacle_clearance(points: np.ndarray, polys: list[np.ndarray], circles: np.ndarray) -> np.ndarray:
   """(K,) signed-free 2D distance from points (K, 2) to the obstacles: 0 inside any obstacle."""
   from aslam.sim.clearance import clearance

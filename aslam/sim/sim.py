@@ -9,9 +9,10 @@ is written in place (the data pointers never change).
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Annotated
+from typing import Annotated, Literal
 
 import mujoco_warp as mjw
 import numpy as np
@@ -21,6 +22,7 @@ import warp as wp
 
 from aslam.lidar import Lidar, LidarConfig, LidarGeometry
 from aslam.scenes.registry import SceneLimits, compose_scene
+from aslam.sim import contacts as C
 from aslam.sim import kernels as K
 from aslam.sim import layouts as L
 from aslam.sim.layouts import LayoutPoolConfig, is_procedural
@@ -32,7 +34,7 @@ __all__ = ["SimConfig", "BatchSim", "SimOverflowError"]
 
 
 class SimOverflowError(RuntimeError):
-  """A contact or constraint buffer overflowed: contacts would have been dropped."""
+  """A contact or constraint buffer overflowed (``SimConfig.on_overflow='raise'``): contacts were dropped."""
 
 
 @dataclass(frozen=True)
@@ -63,10 +65,18 @@ class SimConfig:
   imu_noise: tuple[float, float] = (0.0, 0.0)
   """IMU noise sd: (yaw rad, yaw rate rad/s)."""
   lidar: LidarConfig = field(default_factory=LidarConfig)
-  nconmax: int = 8
-  """Contact slots per world (pooled over all worlds)."""
-  njmax: int = 48
-  """Constraint rows per world."""
+  nconmax: int | None = None
+  """Contact slots per world (pooled over all worlds); None: sized from the scene (aslam.sim.contacts):
+  the pool holds one world's worst case (robot geoms x obstacles within reach x contacts per pair)
+  and ``contact_floor`` slots per world."""
+  contact_floor: int = 16
+  """With ``nconmax`` None: the pool's slots per world (a robot flat against a wall makes 12)."""
+  njmax: int | None = None
+  """Constraint rows per world; None: the rows of the world's share of the contact pool (at most its worst case)."""
+  on_overflow: Literal["collide", "raise"] = "collide"
+  """A full contact or constraint buffer drops contacts. 'collide': the worlds whose contacts may have been
+  cut count as collided in that step (``collided``, ``overflowed``; an env ends their episodes) and the run
+  goes on, ``check()`` reports it once on stderr; 'raise': ``check()`` raises SimOverflowError (soak tests)."""
   overflow_check_every: int = 50
   """Steps between host checks of the overflow flags (each is one small readback)."""
   broadphase: str = "nxn"
@@ -98,6 +108,8 @@ class BatchSim(GraphRunner):
   - ``collided`` (N,) int32, 1 if the robot touched an obstacle during the last step;
     ``penetration`` (N,) deepest contact penetration of the step (m)
   - ``applied`` (N, 2) the (v, w) actually applied after the wheel-speed limit
+  - ``overflowed`` (N,) int32, 1 if a full contact or constraint buffer may have cut the world's
+    contacts during the last step; such a world also reads ``collided`` 1 (see ``SimConfig.on_overflow``)
   """
 
   def __init__(self, cfg: SimConfig):
@@ -107,6 +119,12 @@ class BatchSim(GraphRunner):
       raise ValueError(f"need substeps >= 1 and control_dt > 0, got {cfg.substeps}, {cfg.control_dt}")
     if cfg.broadphase not in ("nxn", "sap_tile", "sap_segmented"):
       raise ValueError(f"broadphase must be nxn, sap_tile or sap_segmented, got {cfg.broadphase!r}")
+    if cfg.on_overflow not in ("collide", "raise"):
+      raise ValueError(f"on_overflow must be 'collide' or 'raise', got {cfg.on_overflow!r}")
+    for name in ("nconmax", "njmax", "contact_floor", "overflow_check_every"):
+      v = getattr(cfg, name)
+      if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
+        raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
     wp.init()
     self.cfg = cfg
     self.device = cfg.device or default_device()
@@ -120,16 +138,24 @@ class BatchSim(GraphRunner):
     if is_procedural(cfg.scene):
       bank, pool = self._pool_scene(physics)
       batch_sizes = {f: n for f in L.BATCHED_FIELDS}
+      self.contact_budget = C.budget(self.mjm, self.robot, boxes=L.layout_boxes(bank))
     else:
       self.mjm, self.robot = compose_scene(cfg.scene, **physics, limits=cfg.limits)
       self.spawn_poses_np = spawn_candidates(self.mjm, self.robot, cfg.spawn_candidates, cfg.spawn_margin, seed=cfg.seed)
+      self.contact_budget = C.budget(self.mjm, self.robot)
+    """How many contacts the scene can make per world (aslam.sim.contacts)."""
+    cb = self.contact_budget
+    naconmax = cfg.nconmax * n if cfg.nconmax is not None else cb.pool(n, cfg.contact_floor)
+    njmax = cfg.njmax if cfg.njmax is not None else cb.rows(n, cfg.contact_floor)
     with wp.ScopedDevice(self.device):
       self.m = mjw.put_model(self.mjm, batch_sizes=batch_sizes)
       self.m.opt.broadphase = mjw.BroadphaseType({"nxn": 0, "sap_tile": 1, "sap_segmented": 2}[cfg.broadphase])
       # solver / line-search iteration caps only bound convergence; buffer overflows stay reported
-      quiet = int(mjw.OverflowType.ITERATIONS | mjw.OverflowType.LS_ITERATIONS)
-      self.m.opt.warn_overflow = int(self.m.opt.warn_overflow) & ~quiet
-      self.d = mjw.make_data(self.mjm, nworld=n, nconmax=cfg.nconmax, njmax=cfg.njmax, naccdmax=cfg.nconmax * n)
+      quiet = mjw.OverflowType.ITERATIONS | mjw.OverflowType.LS_ITERATIONS
+      if cfg.on_overflow == "collide":  # handled here (the worlds end as collisions) and reported once by check()
+        quiet |= mjw.OverflowType.NEFC | mjw.OverflowType.BROADPHASE | mjw.OverflowType.NARROWPHASE
+      self.m.opt.warn_overflow = int(self.m.opt.warn_overflow) & ~int(quiet)
+      self.d = mjw.make_data(self.mjm, nworld=n, naconmax=naconmax, njmax=njmax, naccdmax=naconmax)
       self._alloc()
       if cfg.lidar.backend == "mjwarp":
         mjw.forward(self.m, self.d)
@@ -151,6 +177,8 @@ class BatchSim(GraphRunner):
     self.spawn_poses = torch.as_tensor(self.spawn_poses_np, dtype=torch.float32, device=self.torch_device)
     self._step_graph = self._reset_graph = None
     self._steps_since_check = 0
+    self.overflow_events = 0
+    """Checks that found an overflow (``check``)."""
     self.reset()
     if self.wp_device.is_cuda and cfg.capture_graph:
       self._capture_graphs()
@@ -203,7 +231,10 @@ class BatchSim(GraphRunner):
     self._imu = wp.zeros((n, 2), dtype=float, device=dev)
     self._collided = wp.zeros(n, dtype=int, device=dev)
     self._depth = wp.zeros(n, dtype=float, device=dev)
-    self._overflow = wp.zeros(4, dtype=int, device=dev)
+    self._overflowed = wp.zeros(n, dtype=int, device=dev)
+    self._overflow = wp.zeros(5, dtype=int, device=dev)
+    self._obstacles = wp.array(self.contact_budget.obstacles, dtype=int, device=dev)
+    self._overflow_reported = False
     self._ones = wp.ones(n, dtype=int, device=dev)
     self._reset_mask = wp.zeros(n, dtype=int, device=dev)
     self._reset_pose = wp.zeros((n, 3), dtype=float, device=dev)
@@ -219,6 +250,7 @@ class BatchSim(GraphRunner):
     self.imu = t(self._imu)
     self.collided = t(self._collided)
     self.penetration = t(self._depth)
+    self.overflowed = t(self._overflowed)
     self.applied = t(self._applied)
     self._cmd_t = t(self._cmd)
     self._reset_mask_t = t(self._reset_mask)
@@ -252,7 +284,7 @@ class BatchSim(GraphRunner):
       inputs=[self.qadr, self.act, cfg.wheel_radius, cfg.wheel_separation, cfg.max_wheel_speed, cfg.control_dt, d.qpos, self._cmd],
       outputs=[d.ctrl, self._applied],
     )
-    wp.launch(K.clear_step_kernel, dim=n, outputs=[self._collided, self._depth])
+    wp.launch(K.clear_step_kernel, dim=n, outputs=[self._collided, self._depth, self._overflowed])
     for _ in range(cfg.substeps):
       mjw.step(m, d)  # collision detection at the start of the substep, then integration
       self._check_contacts()
@@ -272,7 +304,25 @@ class BatchSim(GraphRunner):
       inputs=[d.naconmax, self._robot_geom, d.nacon, d.contact.geom, d.contact.worldid, d.contact.dist],
       outputs=[self._collided, self._depth],
     )
-    wp.launch(K.overflow_kernel, dim=self.num_envs, inputs=[d.naconmax, d.njmax, d.nacon, d.nefc], outputs=[self._overflow])
+    wp.launch(
+      K.overflow_kernel,
+      dim=self.num_envs,
+      inputs=[
+        d.naconmax,
+        d.njmax,
+        self.contact_budget.reach,
+        self.robot.body_id,
+        self._obstacles,
+        self.m.geom_aabb,
+        d.nacon,
+        d.ncollision,
+        d.nefc,
+        d.xpos,
+        d.geom_xpos,
+        d.geom_xmat,
+      ],
+      outputs=[self._overflow, self._overflowed, self._collided],
+    )
 
   def _readout(self) -> None:
     cfg = self.cfg
@@ -307,6 +357,7 @@ class BatchSim(GraphRunner):
         self._collided,
         self._depth,
         self._applied,
+        self._overflowed,
       ],
     )
     self.lidar.scan(d.qpos, self._reset_mask, self._counter)
@@ -358,20 +409,32 @@ class BatchSim(GraphRunner):
       poses = self.sample_spawn(len(env_ids))
     self._reset_ids(env_ids, poses)
 
-  def check(self) -> None:
-    """Raises SimOverflowError if a buffer overflowed since the last check (one readback)."""
+  def check(self) -> dict[str, int] | None:
+    """Reads the overflow flags (one readback). Returns None when no buffer overflowed since the last
+    check, else what did: {'contacts': most contacts in one substep, 'naconmax', 'rows': most rows of a
+    world, 'njmax', 'flagged': world-substeps flagged}. With ``on_overflow='raise'`` it raises
+    SimOverflowError instead; with 'collide' (the default) the first overflow is reported on stderr."""
     self._steps_since_check = 0
     flags = self._overflow.numpy().copy()  # on the CPU numpy() is a view of the flags
-    if flags[0] or flags[2]:
-      # reported once: a later check raises only for new overflows (the maxima are kept)
-      self._overflow.assign(np.array([0, flags[1], 0, flags[3]], dtype=np.int32))
+    if not (flags[0] or flags[2]):
+      return None
+    # reported once: a later check reports only new overflows (the maxima are kept)
+    self._overflow.assign(np.array([0, flags[1], 0, flags[3], 0], dtype=np.int32))
+    self.overflow_events += 1
+    out = {"contacts": int(flags[1]), "naconmax": int(self.d.naconmax), "rows": int(flags[3]), "njmax": int(self.d.njmax), "flagged": int(flags[4])}
     if flags[0]:
-      raise SimOverflowError(
+      msg = (
         f"contact buffer overflow: {flags[1]} contacts in one substep exceed naconmax={self.d.naconmax} "
-        f"({self.cfg.nconmax} per world); raise SimConfig.nconmax"
+        f"({self.d.naconmax // self.num_envs} per world); raise SimConfig.nconmax"
       )
-    if flags[2]:
-      raise SimOverflowError(f"constraint buffer overflow: a world needed {flags[3]} constraint rows, njmax={self.d.njmax}; raise SimConfig.njmax")
+    else:
+      msg = f"constraint buffer overflow: a world needed {flags[3]} constraint rows, njmax={self.d.njmax}; raise SimConfig.njmax"
+    if self.cfg.on_overflow == "raise":
+      raise SimOverflowError(msg)
+    if not self._overflow_reported:
+      self._overflow_reported = True
+      print(f"aslam sim: {msg}; the {flags[4]} world-substeps concerned count as collisions, the run goes on", file=sys.stderr, flush=True)
+    return out
 
   @property
   def max_contacts_seen(self) -> int:

@@ -6,10 +6,14 @@ interface only, multicast off, peers 127.0.0.1) on a domain picked from the test
 
 from __future__ import annotations
 
+import json
 import math
 import os
+import shutil
 import threading
 import time
+from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -324,12 +328,27 @@ def test_stale_scans_give_a_zero_twist_within_half_a_second(policy):
   assert not runner.is_alive()
 
 
-def test_onnx_policy_matches_the_checkpoint(policy, tmp_path):
-  """The exported ONNX model with its GRU state gives the torch path's commands, step by step."""
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory) -> Path:
+  """The shipped policy exported once (policy.onnx + policy.json); tests copy the folder before changing it."""
   pytest.importorskip("onnxruntime")
   from aslam.rl.export import export
 
-  written = export("env1_uncertainty", tmp_path, onnx=True, torchscript=False, slim=False)
+  out = tmp_path_factory.mktemp("export")
+  export("env1_uncertainty", out, onnx=True, torchscript=False, slim=False)
+  return out
+
+
+def _copy_export(exported: Path, dest: Path) -> Path:
+  dest.mkdir(parents=True, exist_ok=True)
+  for name in ("policy.onnx", "policy.json"):
+    shutil.copy(exported / name, dest / name)
+  return dest / "policy.onnx"
+
+
+def test_onnx_policy_matches_the_checkpoint(policy, exported, tmp_path):
+  """The exported ONNX model with its GRU state gives the torch path's commands, step by step."""
+  written = {"onnx": str(_copy_export(exported, tmp_path))}
   onnx = load_explorer(written["onnx"])
   assert (onnx.obs_dim, onnx.use_uncertainty, onnx.lidar.n_beams) == (policy.obs_dim, True, 128)
   rng = np.random.default_rng(0)
@@ -418,3 +437,332 @@ def test_cyclone_participants_use_the_loopback_interface_only(tmp_path):
   assert sel and all("lo (" in ln and ln.count("(index") == 1 for ln in sel), sel
   assert "ownip: udp/127.0.0.1" in text
   assert "AllowMulticast/#text: false" in text
+
+
+# --- issue 25: speed limits, stamps, oversized scans, untrusted policy files ----------------------
+
+
+def _fake_policy(v_max: float, w_max: float = 1.0, out=(100.0, 100.0)):
+  """An explorer whose network asks for ``out`` whatever it sees (a hostile or broken export)."""
+  from aslam.ros2.policy import ExplorerPolicy
+  from aslam.slam import SlamConfig
+  from aslam.uncertainty import UncertaintyConfig
+
+  return ExplorerPolicy(
+    name="hostile/policy.onnx",
+    lidar=LID,
+    slam=SlamConfig(),
+    uncertainty=UncertaintyConfig(),
+    use_uncertainty=True,
+    u_at_reset=0.0,
+    obs_dim=130,
+    v_max=v_max,
+    w_max=w_max,
+    _run=lambda obs, h: (np.array([out], np.float32), h),
+    _h0=np.zeros((1, 1, 4), np.float32),
+  )
+
+
+@pytest.mark.parametrize("v_max", [math.inf, math.nan, 0.5, 100.0, 0.0, -1.0])
+def test_a_policy_outside_the_nodes_speed_limits_is_refused(v_max):
+  """Issue 25 item 2: policy.json's action_mapping.v_max = Infinity made the node publish 100 m/s; NaN was
+  accepted too. The file's range must be finite, > 0 and within the node's limits (0.4 m/s, 1 rad/s)."""
+  from aslam.safety import UserError
+
+  with pytest.raises(UserError, match=r"hostile/policy\.onnx.*v_max"):
+    ExploreNode(ExploreConfig(transport="memory"), _fake_policy(v_max), MemoryTransport(), log=lambda s: None)
+  with pytest.raises(UserError, match="w_max"):
+    ExploreNode(ExploreConfig(transport="memory"), _fake_policy(0.4, w_max=math.inf), MemoryTransport(), log=lambda s: None)
+
+
+def _drive_once(cfg: ExploreConfig, pol, log=lambda s: None) -> tuple[float, float]:
+  tr = MemoryTransport()
+  node = ExploreNode(cfg, pol, tr, log=log)
+  node.start()
+  try:
+    cmds = []
+    tr.subscribe("/cmd_vel", M.Twist, RELIABLE_QOS, lambda m: cmds.append((m.linear.x, m.angular.z)))
+    tr.publisher("/scan", M.LaserScan, SENSOR_QOS).publish(_open_scan())
+    tr.publisher("/odom", M.Odometry, SENSOR_QOS).publish(_odom())
+    node.tick()
+    return cmds[-1]
+  finally:
+    node.shutdown()
+
+
+def test_commands_are_clamped_to_the_nodes_own_limits():
+  """A network asking for 100 m/s and 100 rad/s: the Twist is at most the node's limits. --max-linear 0.22
+  (a TurtleBot3 Burger) clamps a 0.4 m/s policy to 0.22 and says so; a faster policy (0.5) needs the limit raised."""
+  from aslam.safety import UserError
+
+  free = ExploreConfig(transport="memory", stop_distance=0.0)
+  assert _drive_once(free, _fake_policy(0.4)) == pytest.approx((0.4, 1.0))
+  assert _drive_once(free, _fake_policy(0.3, 0.5)) == pytest.approx((0.3, 0.5))
+  said = []
+  assert _drive_once(replace(free, max_linear=0.22), _fake_policy(0.4), said.append) == pytest.approx((0.22, 1.0))
+  assert any("clamped to --max-linear 0.22" in m for m in said)
+  with pytest.raises(UserError, match="raise --max-linear to 0.5"):
+    _drive_once(free, _fake_policy(0.5))
+  assert _drive_once(replace(free, max_linear=0.5), _fake_policy(0.5)) == pytest.approx((0.5, 1.0))
+  for bad in (math.inf, math.nan, 0.0, -0.1):
+    with pytest.raises(ValueError, match="max_linear"):
+      ExploreConfig(max_linear=bad)
+  with pytest.raises(ValueError, match="rate"):
+    ExploreConfig(rate=1e-300)
+
+
+def test_a_bad_stamp_is_dropped_and_the_node_goes_on(policy):
+  """Issue 25 item 4: one LaserScan with header.stamp.sec = -5 stopped the explorer (exit status 2). It is
+  dropped and counted like any malformed message (odometry and TF too), and the next valid scan drives."""
+  tr = MemoryTransport()
+  node = ExploreNode(ExploreConfig(transport="memory"), policy, tr, log=lambda s: None)
+  node.start()
+  try:
+    cmds = []
+    tr.subscribe("/cmd_vel", M.Twist, RELIABLE_QOS, lambda m: cmds.append((m.linear.x, m.angular.z)))
+    scan, odom = tr.publisher("/scan", M.LaserScan, SENSOR_QOS), tr.publisher("/odom", M.Odometry, SENSOR_QOS)
+    odom.publish(_odom())
+    bad = _open_scan()
+    bad.header.stamp.sec = -5
+    scan.publish(bad)
+    bad_odom = _odom(t=0.05)
+    bad_odom.header.stamp.sec = -1
+    odom.publish(bad_odom)
+    node.tick()
+    st = node.stats()
+    assert st["scans"] == 0 and st["odom"] == 1 and st["dropped"] == {"scan_stamp": 1, "odom_stamp": 1}
+    for k in range(3):  # the node goes on
+      s = _open_scan()
+      s.header.stamp = M.stamp(0.1 * (k + 1))
+      scan.publish(s)
+      odom.publish(_odom(0.01 * k, t=0.1 * (k + 1)))
+      node.tick()
+    assert node.stats()["slam_steps"] == 2 and cmds[-1][0] > 0
+  finally:
+    node.shutdown()
+
+
+def test_an_oversized_scan_is_dropped_before_it_is_processed(policy):
+  """Issue 25 (low): a 300 k beam LaserScan was resampled (memory doubled, the loop stalled). Scans beyond
+  max_scan_beams (8192) are dropped and counted without an array being made of them."""
+  tr = MemoryTransport()
+  node = ExploreNode(ExploreConfig(transport="memory"), policy, tr, log=lambda s: None)
+  node.start()
+  try:
+    n = 300_000
+    big = _scan(n=n, ranges=np.ones(n, np.float32))
+    t0 = time.monotonic()
+    node.on_scan(big)
+    assert time.monotonic() - t0 < 0.05 and node.stats()["dropped"] == {"scan_size": 1} and node.stats()["scans"] == 0
+    node.on_scan(_scan(n=360, ranges=np.ones(360, np.float32)))  # an LDS-01 scan still passes
+    assert node.stats()["scans"] == 1
+  finally:
+    node.shutdown()
+  with pytest.raises(ValueError, match="max_scan_beams"):
+    ExploreConfig(max_scan_beams=1)
+
+
+def _explore_cli(args: list[str]) -> tuple[int, str]:
+  """``aslam ros2 explore ...`` in-process: (exit status, stderr)."""
+  import contextlib
+  import io
+
+  from aslam.cli import main
+
+  err = io.StringIO()
+  with contextlib.redirect_stderr(err), pytest.raises(SystemExit) as e:
+    main(["ros2", "explore", "--transport", "memory", "--duration", "0.2", *args])  # the later flag wins
+  return e.value.code, err.getvalue()
+
+
+def test_explore_refuses_an_export_whose_policy_json_sets_an_infinite_speed(exported, tmp_path):
+  """Issue 25 item 2, as reported: ``v_max = Infinity`` in policy.json: one line naming the file, status 2, no node."""
+  onnx = _copy_export(exported, tmp_path / "inf")
+  meta = json.loads(onnx.with_name("policy.json").read_text())
+  meta["action_mapping"]["v_max"] = float("inf")
+  onnx.with_name("policy.json").write_text(json.dumps(meta))  # json writes Infinity
+  code, err = _explore_cli(["--policy", str(onnx)])
+  assert code == 2 and len(err.strip().splitlines()) == 1 and str(onnx.with_name("policy.json")) in err and "v_max" in err, err
+
+
+def _meta_edit(meta: dict, keys: str, value) -> dict:
+  *path, last = keys.split(".")
+  d = meta
+  for k in path:
+    d = d[k]
+  d[last] = value
+  return meta
+
+
+@pytest.mark.parametrize(
+  ("keys", "value", "needle"),
+  [
+    ("hidden.size", 10_000_000, "hidden.size"),
+    ("hidden.layers", 0, "hidden.layers"),
+    ("lidar.n_beams", -5, "lidar.n_beams"),
+    ("lidar.n_beams", 0, "lidar.n_beams"),
+    ("lidar.n_beams", "128", "lidar.n_beams"),
+    ("lidar.n_beams", True, "lidar.n_beams"),
+    ("lidar.fov", float("nan"), "lidar.fov"),
+    ("lidar.max_range", 1e308, "lidar.max_range"),
+    ("obs_dim", 131, "obs_dim"),
+    ("variant", "<script>", "variant"),
+    ("action_mapping.w_max", float("nan"), "w_max"),
+  ],
+)
+def test_absurd_policy_json_values_are_refused_naming_the_file(exported, tmp_path, keys, value, needle):
+  """Issue 25 (low): absurd policy.json values gave a traceback or started anyway; each is refused naming the file."""
+  from aslam.safety import UserError
+
+  onnx = _copy_export(exported, tmp_path)
+  meta = _meta_edit(json.loads(onnx.with_name("policy.json").read_text()), keys, value)
+  onnx.with_name("policy.json").write_text(json.dumps(meta))
+  with pytest.raises(UserError, match=needle) as e:
+    ExploreNode(ExploreConfig(transport="memory"), load_explorer(onnx), MemoryTransport(), log=lambda s: None)
+  assert "policy" in str(e.value)
+
+
+@pytest.mark.parametrize("kind", ["empty", "truncated", "garbage", "deep_json", "list_json", "huge_json"])
+def test_a_corrupt_export_gives_one_line_naming_the_file(exported, tmp_path, kind):
+  """Issue 25 (low): a corrupt, empty or truncated .onnx, or a policy.json nested too deeply or not an object:
+  ``aslam ros2 explore`` gives one line naming the file and status 2."""
+  onnx = _copy_export(exported, tmp_path)
+  meta = onnx.with_name("policy.json")
+  bad = {"empty": onnx, "truncated": onnx, "garbage": onnx}.get(kind, meta)
+  if kind == "empty":
+    onnx.write_bytes(b"")
+  elif kind == "truncated":
+    onnx.write_bytes(onnx.read_bytes()[:4000])
+  elif kind == "garbage":
+    onnx.write_bytes(os.urandom(20000))
+  elif kind == "deep_json":
+    meta.write_text("[" * 100_000 + "]" * 100_000)
+  elif kind == "list_json":
+    meta.write_text("[1, 2, 3]")
+  else:
+    meta.write_text(" " * (2 << 20) + "{}")
+  code, err = _explore_cli(["--policy", str(onnx)])
+  assert code == 2 and len(err.strip().splitlines()) == 1 and str(bad) in err, err
+
+
+# --- issue 25 item 3: DDS on one interface ----------------------------------------------------------
+
+
+def _udp_sockets_of_this_process() -> list[tuple[str, int, str]]:
+  """(address, port, device) of every UDP socket of this process: /proc/self/net/udp{,6} by inode, the
+  device from SO_BINDTODEVICE ('' when not confined)."""
+  import socket
+  import struct
+
+  fds = {}
+  for fd in os.listdir("/proc/self/fd"):
+    try:
+      t = os.readlink(f"/proc/self/fd/{fd}")
+    except OSError:
+      continue
+    if t.startswith("socket:["):
+      fds[t[8:-1]] = int(fd)
+  out = []
+  for proto in ("udp", "udp6"):
+    for line in open(f"/proc/self/net/{proto}").read().splitlines()[1:]:
+      f = line.split()
+      if f[9] not in fds:
+        continue
+      hexaddr, hexport = f[1].split(":")
+      addr = socket.inet_ntoa(struct.pack("<I", int(hexaddr, 16))) if len(hexaddr) == 8 else ("::" if int(hexaddr, 16) == 0 else hexaddr)
+      s = socket.socket(fileno=os.dup(fds[f[9]]))
+      try:
+        dev = s.getsockopt(socket.SOL_SOCKET, socket.SO_BINDTODEVICE, 16).rstrip(b"\0").decode()
+      finally:
+        s.close()
+      out.append((addr, int(hexport, 16), dev))
+  return out
+
+
+def test_every_dds_socket_is_confined_to_the_loopback_interface():
+  """Issue 25 item 3: with the loopback configuration ``ss -tulpn`` showed UDP 0.0.0.0:7410 / 7411 (Cyclone binds
+  its receiving sockets to the wildcard address whatever its configuration says). Now every socket the transport
+  opens is on 127.0.0.1 or confined to 'lo' (ss: 0.0.0.0%lo): none listens on 0.0.0.0 for every interface."""
+  before = {(a, p) for a, p, _ in _udp_sockets_of_this_process()}
+  tr = CycloneTransport(100 + (os.getpid() + 53) % 100)  # the nodes' default: --dds-interface lo
+  try:
+    tr.publisher("/cmd_vel", M.Twist, RELIABLE_QOS).publish(M.Twist())
+    mine = [s for s in _udp_sockets_of_this_process() if (s[0], s[1]) not in before]
+    assert len(mine) >= 2 and tr.interface == ("lo", "127.0.0.1"), mine
+    assert all(a == "127.0.0.1" or dev == "lo" for a, _, dev in mine), f"a DDS socket listens beyond loopback: {mine}"
+    ss = shutil.which("ss")
+    if ss:
+      import subprocess
+
+      lines = [ln for ln in subprocess.run([ss, "-uanp"], capture_output=True, text=True).stdout.splitlines() if f"pid={os.getpid()}," in ln]
+      local = [ln.split()[3] for ln in lines]  # State Recv-Q Send-Q Local Peer Process
+      assert local and not any(a.startswith(("0.0.0.0:", "*:", "[::]:")) for a in local), local
+  finally:
+    tr.close()
+
+
+def test_a_confined_socket_gets_nothing_from_other_interfaces():
+  """What the confinement does, on a socket of our own bound to 0.0.0.0: a datagram to this machine's other
+  address (when it has one) is not delivered, one to 127.0.0.1 is."""
+  import socket
+
+  from aslam.ros2.transport import _interface_address, confine_sockets
+
+  other = next((a for _, n in socket.if_nameindex() if n != "lo" and (a := _interface_address(n)) and not a.startswith("127.")), None)
+  rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+  rx.bind(("0.0.0.0", 0))
+  rx.settimeout(0.3)
+  try:
+    inode = str(os.fstat(rx.fileno()).st_ino)
+    assert confine_sockets({inode}, "lo", "127.0.0.1") == [("0.0.0.0", rx.getsockname()[1])]
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
+      if other is not None:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as free:  # the control: an unconfined socket gets it
+          free.bind(("0.0.0.0", 0))
+          free.settimeout(1.0)
+          tx.sendto(b"from outside", (other, free.getsockname()[1]))
+          assert free.recvfrom(64)[0] == b"from outside"
+        tx.sendto(b"from outside", (other, rx.getsockname()[1]))
+        with pytest.raises(TimeoutError):
+          rx.recvfrom(64)
+      tx.sendto(b"local", ("127.0.0.1", rx.getsockname()[1]))
+      assert rx.recvfrom(64)[0] == b"local"
+  finally:
+    rx.close()
+
+
+def test_the_dds_interface_is_an_explicit_option():
+  """--dds-interface takes a name or an IPv4 address of this machine; anything else is one clear error;
+  a non-loopback interface gets a configuration on that interface alone (ROS 2's multicast discovery)."""
+  import socket
+
+  from aslam.ros2.sim_node import SimRos2Config
+  from aslam.ros2.transport import interface_config, resolve_interface
+  from aslam.safety import UserError
+
+  assert ExploreConfig().dds_interface == "lo" and SimRos2Config().dds_interface == "lo"
+  assert resolve_interface("lo") == ("lo", "127.0.0.1") and resolve_interface("127.0.0.1") == ("lo", "127.0.0.1")
+  with pytest.raises(UserError, match="no interface of this machine"):
+    resolve_interface("wlan9")
+  with pytest.raises(UserError, match="no interface of this machine"):
+    resolve_interface("10.255.255.254")
+  assert interface_config("lo") == loopback_config()
+  other = [n for _, n in socket.if_nameindex() if n != "lo"]
+  if other:
+    cfg = interface_config(other[0])
+    assert f"<NetworkInterface name='{other[0]}'/>" in cfg and "127.0.0.1" not in cfg
+
+
+def test_explore_checks_its_outputs_and_numbers_before_it_starts(tmp_path):
+  """Issue 25 (low): ``--stats-out`` was checked only after the run; absurd rates gave tracebacks."""
+  blocker = tmp_path / "file"
+  blocker.write_text("x")
+  for args, needle in (
+    (["--stats-out", str(blocker / "stats.json")], "--stats-out"),
+    (["--rate", "1e-300"], "rate"),
+    (["--duration", "nan"], "--duration"),
+    (["--grid-size", "100000", "100000"], "grid_size"),
+    (["--max-linear", "inf"], "max_linear"),
+  ):
+    code, err = _explore_cli(args)
+    assert code == 2 and needle in err and len(err.strip().splitlines()) == 1, (args, err)

@@ -12,7 +12,8 @@ to [min_range, max_range] and quantized to the lidar's resolution. Of the scan's
 (the TurtleBot3 LDS driver reports 0 for no echo) are no return; -inf (REP 117: too close) is
 ``min_range``.
 
-A scan is malformed (``MalformedMessage``, the node drops and counts it) when its geometry is
+A scan is malformed (``MalformedMessage``, the node drops and counts it) when it has more than
+``max_beams`` ranges, its stamp is no valid time (``stamp_seconds``), its geometry is
 not finite or inconsistent (zero increment, ``ranges`` length not matching angle_min..angle_max,
 ``intensities`` neither empty nor as long as ``ranges``), a finite range is negative, or it
 does not cover the policy's field of view (unless ``allow_partial_fov``: uncovered policy beams
@@ -41,6 +42,7 @@ from aslam.se2 import between, compose, inverse, wrap  # noqa: F401 (between, wr
 __all__ = [
   "MalformedMessage",
   "ScanResampler",
+  "stamp_seconds",
   "odometry_pose",
   "pose_covariance_ros",
   "pose_covariance_body",
@@ -62,6 +64,15 @@ class MalformedMessage(ValueError):
     self.reason = reason
 
 
+def stamp_seconds(t: M.Time) -> float:
+  """Seconds of a message stamp; MalformedMessage ('stamp') unless it is a valid ROS time: sec >= 0,
+  0 <= nanosec < 1e9 (a negative stamp, e.g. sec = -5, is no time the node can order or publish)."""
+  sec, ns = t.sec, t.nanosec
+  if not (isinstance(sec, int) and isinstance(ns, int)) or sec < 0 or not 0 <= ns < 1_000_000_000:
+    raise MalformedMessage("stamp", f"header stamp sec={sec}, nanosec={ns} is no valid time")
+  return sec + ns * 1e-9
+
+
 def map_to_odom(map_base: np.ndarray, odom_base: np.ndarray) -> np.ndarray:
   """The map->odom transform that places the base at ``map_base`` given its odometry pose
   ``odom_base``: T_map_odom = T_map_base * T_odom_base^-1."""
@@ -78,11 +89,14 @@ class ScanResampler:
       frame, for a lidar mounted rotated.
     allow_partial_fov: accept scans that do not cover the policy's field of view (the uncovered
       beams read no return) instead of dropping them.
+    max_beams: the most ranges a scan may have.
   """
 
   lidar: LidarConfig = LidarConfig()
   angle_offset: float = 0.0
   allow_partial_fov: bool = False
+  max_beams: int = 8192
+  """Scans with more ranges (or intensities) are malformed ('size'), before any array is made of them."""
 
   @property
   def angles(self) -> np.ndarray:
@@ -93,6 +107,8 @@ class ScanResampler:
   def __call__(self, scan: M.LaserScan) -> np.ndarray:
     """The policy's (n_beams,) float32 ranges of ``scan``; raises MalformedMessage."""
     lid = self.lidar
+    if len(scan.ranges) > self.max_beams or len(scan.intensities) > self.max_beams:
+      raise MalformedMessage("size", f"{len(scan.ranges)} ranges, {len(scan.intensities)} intensities: more than max_scan_beams={self.max_beams}")
     a0, a1, inc = float(scan.angle_min), float(scan.angle_max), float(scan.angle_increment)
     rmin, rmax = float(scan.range_min), float(scan.range_max)
     if not all(math.isfinite(v) for v in (a0, a1, inc, rmin, rmax)):

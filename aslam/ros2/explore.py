@@ -55,14 +55,18 @@ from aslam.ros2.convert import (
   occupancy_grid,
   odometry_pose,
   pose_covariance_ros,
+  stamp_seconds,
   transform,
   transform_pose,
   wrap,
 )
-from aslam.ros2.policy import ExplorerPolicy, load_explorer
+from aslam.ros2.policy import ExplorerPolicy, check_speed_limits, load_explorer
 from aslam.ros2.transport import LATCHED_QOS, RELIABLE_QOS, SENSOR_QOS, TF_QOS, Transport, dds_topic, make_transport
 
 __all__ = ["ExploreConfig", "ExploreNode", "explore", "robot_lidar_mount"]
+
+MAX_GRID_CELLS = 8192
+"""Largest SLAM grid side (cells): 8192 x 8192 cells of 0.1 m is a 0.8 km square, 256 MB of log-odds."""
 
 
 @dataclass(frozen=True)
@@ -88,10 +92,12 @@ class ExploreConfig:
   """Where the odometry pose comes from: ``odom_topic`` or the TF odom_frame -> base_frame on ``tf_topic``."""
   rate: float = 10.0
   """Control ticks per second (the training's control period is 0.1 s)."""
-  max_linear: float | None = None
-  """Largest |v| sent (m/s); None: the policy's own limit (training: 0.4; a TurtleBot3 Burger drives at most 0.22)."""
-  max_angular: float | None = None
-  """Largest |w| sent (rad/s); None: the policy's own limit."""
+  max_linear: float = 0.4
+  """The node's own limit on |v| (m/s), the training action range by default: every Twist sent is clamped to
+  it. A policy whose action range (policy.json, checkpoint) is not finite, or exceeds both this and the
+  training range, is refused. A TurtleBot3 Burger drives at most 0.22 m/s (docs/ros2.md#speed-limits)."""
+  max_angular: float = 1.0
+  """The node's own limit on |w| (rad/s), the training action range by default (a Burger turns at most 2.84 rad/s)."""
   stop_distance: float = 0.2
   """Safety stop: v = 0 while a reading within ``stop_half_angle`` of the heading is closer (m, from the lidar); 0 disables."""
   stop_half_angle: float = 1.05
@@ -108,30 +114,45 @@ class ExploreConfig:
   """Yaw of the scan frame in the base frame (rad), for a lidar mounted rotated."""
   allow_partial_fov: bool = False
   """Accept scans narrower than the policy's field of view (uncovered beams read no return); else they are dropped."""
+  max_scan_beams: int = 8192
+  """Scans with more beams are dropped and counted (``scan_size``): a 2D lidar has a few thousand at most
+  (LDS-01: 360), and an oversized scan would stall the control loop."""
   grid_size: tuple[int, int] | None = None
   """SLAM grid cells (rows along y, columns along x), centred on the start pose; None: the policy's
   (200 x 200 cells of 0.1 m, a 20 m square). The SLAM maps nothing outside it."""
   lidar_mount: tuple[float, float, float] | None = None
   """Lidar position in the base frame (m); None: the training robot's (TurtleBot3 Burger, x -0.032, z 0.182)."""
   transport: Literal["cyclone", "rclpy", "auto", "memory"] = "cyclone"
-  """'cyclone': DDS through cyclonedds (loopback only unless CYCLONEDDS_URI is set); 'rclpy' needs a sourced ROS 2."""
+  """'cyclone': DDS through cyclonedds on ``dds_interface``; 'rclpy' needs a sourced ROS 2 (its RMW's configuration)."""
+  dds_interface: str = "lo"
+  """The network interface DDS runs on, a name (lo, eth0, wlan0) or its IPv4 address; every DDS socket is
+  confined to it. Default: loopback, nothing leaves this machine; the robot's network when deploying;
+  'any': every interface (Cyclone's defaults or CYCLONEDDS_URI). docs/ros2.md#what-dds-exposes."""
   domain_id: int | None = None
   """DDS domain; None: $ROS_DOMAIN_ID or 0."""
 
   def __post_init__(self) -> None:
-    if not self.rate > 0:
-      raise ValueError(f"rate must be > 0, got {self.rate}")
+    if not (math.isfinite(self.rate) and 0.1 <= self.rate <= 1000.0):
+      raise ValueError(f"rate must be in [0.1, 1000] Hz, got {self.rate}")
     for name in ("scan_timeout", "odom_timeout"):
-      if not getattr(self, name) > 0:
-        raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-    for name in ("max_linear", "max_angular"):
       v = getattr(self, name)
-      if v is not None and not v >= 0:
-        raise ValueError(f"{name} must be >= 0, got {v}")
+      if not (math.isfinite(v) and 0.001 <= v <= 3600.0):
+        raise ValueError(f"{name} must be in [0.001, 3600] s, got {v}")
+    for name, hi in (("max_linear", 10.0), ("max_angular", 50.0)):
+      v = getattr(self, name)
+      if not (math.isfinite(v) and 0 < v <= hi):
+        raise ValueError(f"{name} must be a speed in (0, {hi:g}], got {v}")
+    for name in ("stop_distance", "stop_half_angle", "yaw_offset", "scan_angle_offset"):
+      if not math.isfinite(getattr(self, name)):
+        raise ValueError(f"{name} must be finite, got {getattr(self, name)}")
     if self.stop_distance < 0 or self.stop_half_angle < 0:
       raise ValueError("stop_distance and stop_half_angle must be >= 0")
-    if self.grid_size is not None and (len(self.grid_size) != 2 or min(self.grid_size) < 8):
-      raise ValueError(f"grid_size must be (rows, cols) of at least 8 cells each, got {self.grid_size}")
+    if not 2 <= self.max_scan_beams <= 1_000_000:
+      raise ValueError(f"max_scan_beams must be in [2, 1000000], got {self.max_scan_beams}")
+    if self.lidar_mount is not None and not all(math.isfinite(v) and abs(v) <= 10 for v in self.lidar_mount):
+      raise ValueError(f"lidar_mount must be finite, within 10 m of the base, got {self.lidar_mount}")
+    if self.grid_size is not None and (len(self.grid_size) != 2 or min(self.grid_size) < 8 or max(self.grid_size) > MAX_GRID_CELLS):
+      raise ValueError(f"grid_size must be (rows, cols) of 8 to {MAX_GRID_CELLS} cells each, got {self.grid_size}")
     if self.map_every < 1:
       raise ValueError(f"map_every must be >= 1, got {self.map_every}")
     if self.odom_source not in ("topic", "tf"):
@@ -166,10 +187,9 @@ class ExploreNode:
 
   def __init__(self, cfg: ExploreConfig, policy: ExplorerPolicy, transport: Transport, log=print):
     self.cfg, self.policy, self.transport, self.log = cfg, policy, transport, log
-    self.resampler = ScanResampler(policy.lidar, cfg.scan_angle_offset, cfg.allow_partial_fov)
+    self.max_v, self.max_w = check_speed_limits(policy, cfg.max_linear, cfg.max_angular, log)
+    self.resampler = ScanResampler(policy.lidar, cfg.scan_angle_offset, cfg.allow_partial_fov, max_beams=cfg.max_scan_beams)
     self.mount = cfg.lidar_mount if cfg.lidar_mount is not None else robot_lidar_mount()
-    self.max_v = policy.v_max if cfg.max_linear is None else cfg.max_linear
-    self.max_w = policy.w_max if cfg.max_angular is None else cfg.max_angular
     angles = self.resampler.angles
     self._front = np.abs(angles) <= cfg.stop_half_angle
     self._lock = threading.Lock()
@@ -253,29 +273,32 @@ class ExploreNode:
 
   def on_scan(self, msg: M.LaserScan) -> None:
     try:
+      stamp = stamp_seconds(msg.header.stamp)
       ranges = self.resampler(msg)
     except MalformedMessage as e:
       self._drop("scan_" + e.reason, e)
       return
-    self._store(self._scan, ranges, M.stamp_seconds(msg.header.stamp), "scans")
+    self._store(self._scan, ranges, stamp, "scans")
 
   def on_odom(self, msg: M.Odometry) -> None:
     try:
+      stamp = stamp_seconds(msg.header.stamp)
       pose = odometry_pose(msg)
     except MalformedMessage as e:
       self._drop("odom_" + e.reason, e)
       return
-    self._store(self._odom, pose, M.stamp_seconds(msg.header.stamp), "odom")
+    self._store(self._odom, pose, stamp, "odom")
 
   def on_tf(self, msg: M.TFMessage) -> None:
     for tr in msg.transforms:
       if tr.header.frame_id.lstrip("/") == self.cfg.odom_frame and tr.child_frame_id.lstrip("/") == self.cfg.base_frame:
         try:
+          stamp = stamp_seconds(tr.header.stamp)
           pose = transform_pose(tr)
         except MalformedMessage as e:
           self._drop("tf_" + e.reason, e)
           continue
-        self._store(self._odom, pose, M.stamp_seconds(tr.header.stamp), "odom")
+        self._store(self._odom, pose, stamp, "odom")
 
   def _store(self, slot: _Input, value, stamp: float, counter: str) -> None:
     with self._lock:
@@ -472,15 +495,20 @@ def explore(
     policy: a shipped policy name, a checkpoint (model_<it>.pt, policy.pt), a run folder, or an exported policy.onnx.
     config: topics, frames, rate, speed limits, safety stop, watchdog timeouts, transport.
     duration: stop after this many seconds (default: run until stopped).
-    stats_out: write the node's counters as JSON here at the end.
+    stats_out: write the node's counters as JSON here at the end (checked before the start, written atomically).
   """
   import warp as wp
 
+  from aslam.safety import atomic_write_text, check_writable, require
+
+  require(duration is None or (math.isfinite(duration) and duration > 0), f"--duration must be a number of seconds > 0, got {duration}")
+  if stats_out is not None:
+    check_writable(stats_out, "--stats-out", is_file=True)  # before the run, not after it
   wp.config.quiet = True
   wp.config.log_level = wp.LOG_WARNING
   torch.set_num_threads(1)
   pol = load_explorer(policy)
-  transport = make_transport(config.transport, config.domain_id, node_name="aslam_explorer")
+  transport = make_transport(config.transport, config.domain_id, node_name="aslam_explorer", interface=config.dds_interface)
   node = ExploreNode(config, pol, transport)
 
   def on_signal(signum, frame):
@@ -498,6 +526,6 @@ def explore(
     print(f"aslam ros2 explore: stopped; {node.summary()}")
     if stats_out is not None:
       Path(stats_out).parent.mkdir(parents=True, exist_ok=True)
-      Path(stats_out).write_text(json.dumps(stats, indent=1))
+      atomic_write_text(stats_out, json.dumps(stats, indent=1))
     transport.close()
   return stats

@@ -4,14 +4,19 @@ ONNX model with its GRU state, plus what the node needs to rebuild the training 
 ``load_explorer(spec)``: ``spec`` is a shipped policy name, a checkpoint / run folder (through
 ``aslam.rl.export.load_policy``, the project's checkpoint loader), or a ``policy.onnx`` written
 by ``aslam export`` (its ``policy.json`` beside it gives the observation layout, the lidar and
-the uncertainty normalization; the SLAM then uses ``SlamConfig()``'s defaults).
+the uncertainty normalization; the SLAM then uses ``SlamConfig()``'s defaults). Both files are
+untrusted: every policy.json value is checked (type, finite, range: ``_meta_number``), the
+model must load and take one step with the layout the file describes, or the file is refused
+(UserError naming it). ``check_speed_limits`` bounds the action range by the node's limits.
 Both paths compute the same thing (``aslam.rl.export.ExportedActor``): normalizer, one GRU
 step, MLP mean, the training's action mapping -> (v m/s, w rad/s).
 """
 
 from __future__ import annotations
 
+import functools
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -19,10 +24,11 @@ import numpy as np
 import torch
 
 from aslam.lidar import LidarConfig
+from aslam.safety import UserError, one_line_text
 from aslam.slam import SlamConfig
 from aslam.uncertainty import UncertaintyConfig
 
-__all__ = ["ExplorerPolicy", "load_explorer"]
+__all__ = ["ExplorerPolicy", "check_speed_limits", "load_explorer", "read_policy_meta"]
 
 
 @dataclass
@@ -89,6 +95,50 @@ def _torch_policy(spec: str) -> ExplorerPolicy:
   )
 
 
+MAX_META_BYTES = 1 << 20
+"""Largest policy.json read (bytes); aslam export writes about 5 kB."""
+MAX_ONNX_BYTES = 256 << 20
+"""Largest policy.onnx loaded (bytes); the shipped policy's export is about 0.5 MB."""
+MAX_BEAMS = 4096
+"""Most lidar beams a policy may take (the paper's: 128)."""
+MAX_HIDDEN = (8, 4096)
+"""Most GRU layers and units a policy.json may describe."""
+
+
+def _meta_number(meta_path: Path, meta: dict, keys: str, lo: float, hi: float, integer: bool = False, lo_open: bool = False) -> float:
+  """The number at ``keys`` ('lidar.fov') of policy.json: a JSON number (no bool, no string), finite,
+  in [lo, hi] (with ``lo_open``: above lo), an integer with ``integer``; else UserError naming the file and key."""
+  v: object = meta
+  for k in keys.split("."):
+    if not isinstance(v, dict) or k not in v:
+      raise UserError(f"{meta_path}: not an aslam export policy.json (no {keys})")
+    v = v[k]
+  ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+  ok = ok and (not integer or float(v).is_integer()) and (v > lo if lo_open else v >= lo) and v <= hi
+  if not ok:
+    kind = "an integer" if integer else "a number"
+    raise UserError(f"{meta_path}: {keys} must be {kind} in {'(' if lo_open else '['}{lo:g}, {hi:g}], got {v!r}")
+  return int(v) if integer else float(v)
+
+
+def read_policy_meta(meta_path: Path) -> dict:
+  """policy.json as a dict (an untrusted file: size-capped, any JSON error or a non-object top is a UserError naming it)."""
+  try:
+    size = meta_path.stat().st_size
+    if size > MAX_META_BYTES:
+      raise UserError(f"{meta_path}: {size:,} bytes, more than the {MAX_META_BYTES:,} a policy.json may have")
+    meta = json.loads(meta_path.read_bytes().decode("utf-8"))
+  except UserError:
+    raise
+  except RecursionError:
+    raise UserError(f"{meta_path}: not an aslam export policy.json (nested too deeply)") from None
+  except (ValueError, UnicodeDecodeError) as e:
+    raise UserError(f"{meta_path}: not valid JSON ({e})") from None
+  if not isinstance(meta, dict):
+    raise UserError(f"{meta_path}: not an aslam export policy.json (the top is a {type(meta).__name__}, not an object)")
+  return meta
+
+
 def _onnx_policy(path: Path) -> ExplorerPolicy:
   try:
     import onnxruntime as ort
@@ -97,22 +147,50 @@ def _onnx_policy(path: Path) -> ExplorerPolicy:
   meta_path = path.with_name("policy.json")
   if not meta_path.is_file():
     raise FileNotFoundError(f"{path}: no policy.json beside it (aslam export writes both); it gives the observation layout")
-  meta = json.loads(meta_path.read_text())
+  meta = read_policy_meta(meta_path)
+  num = functools.partial(_meta_number, meta_path, meta)
+  n_beams = num("lidar.n_beams", 2, MAX_BEAMS, integer=True)
+  fov = num("lidar.fov", 0.0, 2 * math.pi, lo_open=True)
+  min_range = num("lidar.min_range", 0.0, 1000.0, lo_open=True)
+  max_range = num("lidar.max_range", min_range, 1000.0, lo_open=True)
+  layers, size = num("hidden.layers", 1, MAX_HIDDEN[0], integer=True), num("hidden.size", 1, MAX_HIDDEN[1], integer=True)
+  d_min = num("uncertainty.d_min", 0.0, 1e6, lo_open=True)
+  d_max = num("uncertainty.d_max", d_min, 1e6, lo_open=True)
+  decay = num("uncertainty.decay", 0.0, 1.0)
+  v_max, w_max = (
+    num("action_mapping.v_max", 0.0, 100.0, lo_open=True),
+    num("action_mapping.w_max", 0.0, 100.0, lo_open=True),
+  )  # the node's limits: check_speed_limits
+  variant, mode = meta.get("variant"), meta["uncertainty"].get("mode")
+  if variant not in ("uncertainty", "exploratory"):
+    raise UserError(f"{meta_path}: variant must be 'uncertainty' or 'exploratory', got {variant!r}")
+  if mode not in ("fixed", "episode"):
+    raise UserError(f"{meta_path}: uncertainty.mode must be 'fixed' or 'episode', got {mode!r}")
+  obs_dim = num("obs_dim", 1, MAX_BEAMS + 2, integer=True)
+  if obs_dim != n_beams + 1 + (variant == "uncertainty"):
+    raise UserError(f"{meta_path}: obs_dim {obs_dim} does not fit {n_beams} beams + yaw{' + U' if variant == 'uncertainty' else ''}")
+  lidar = LidarConfig(n_beams=n_beams, fov=fov, min_range=min_range, max_range=max_range)
+  ucfg = UncertaintyConfig(mode=mode, d_min=d_min, d_max=d_max, decay=decay)
+  size_b = path.stat().st_size
+  if not 0 < size_b <= MAX_ONNX_BYTES:
+    raise UserError(f"{path}: {size_b:,} bytes: not an ONNX policy (empty, or more than {MAX_ONNX_BYTES:,} bytes)")
   try:
-    lid = meta["lidar"]
-    lidar = LidarConfig(n_beams=int(lid["n_beams"]), fov=float(lid["fov"]), min_range=float(lid["min_range"]), max_range=float(lid["max_range"]))
-    u = meta["uncertainty"]
-    ucfg = UncertaintyConfig(mode=str(u["mode"]), d_min=float(u["d_min"]), d_max=float(u["d_max"]), decay=float(u["decay"]))
-    act = meta["action_mapping"]
-    layers, size = int(meta["hidden"]["layers"]), int(meta["hidden"]["size"])
-    obs_dim, variant = int(meta["obs_dim"]), str(meta["variant"])
-  except (KeyError, TypeError, ValueError) as e:
-    raise ValueError(f"{meta_path}: not an aslam export policy.json ({type(e).__name__}: {e})") from None
-  sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+  except Exception as e:  # onnxruntime's own exception types (InvalidProtobuf, Fail, ...)
+    raise UserError(f"{path}: not a readable ONNX model ({one_line_text(str(e))[:300]})") from None
+  h0 = np.zeros((layers, 1, size), dtype=np.float32)
 
   def run(obs: np.ndarray, h: np.ndarray):
     cmd, _, h_out = sess.run(["cmd", "actions", "h_out"], {"obs": obs, "h_in": h})
     return cmd, h_out
+
+  try:  # one step with the layout policy.json describes: the model must take it and give (1, 2) and the state back
+    cmd, h1 = run(np.zeros((1, obs_dim), dtype=np.float32), h0)
+    ok = np.shape(cmd) == (1, 2) and np.shape(h1) == h0.shape
+  except Exception as e:
+    raise UserError(f"{path}: the model does not run with the layout of {meta_path.name} ({one_line_text(str(e))[:300]})") from None
+  if not ok:
+    raise UserError(f"{path}: the model gives cmd {np.shape(cmd)} and h_out {np.shape(h1)}, {meta_path.name} describes (1, 2) and {h0.shape}")
 
   from aslam.env.config import EnvConfig
 
@@ -124,11 +202,41 @@ def _onnx_policy(path: Path) -> ExplorerPolicy:
     use_uncertainty=variant == "uncertainty",
     u_at_reset=EnvConfig().u_at_reset,
     obs_dim=obs_dim,
-    v_max=float(act["v_max"]),
-    w_max=float(act["w_max"]),
+    v_max=v_max,
+    w_max=w_max,
     _run=run,
-    _h0=np.zeros((layers, 1, size), dtype=np.float32),
+    _h0=h0,
   )
+
+
+TRAINING_LIMITS = (0.4, 1.0)
+"""The training action range (ActionConfig: v_max m/s, w_max rad/s): the node's default speed limits."""
+
+
+def check_speed_limits(policy: ExplorerPolicy, max_linear: float, max_angular: float, log=None) -> tuple[float, float]:
+  """The (v, w) limits the node sends at most for ``policy``: ``max_linear`` / ``max_angular`` (the node's own).
+
+  The policy's action range (``v_max``, ``w_max``: from policy.json or the checkpoint, untrusted) must be
+  finite and > 0, and within the training range (``TRAINING_LIMITS``) or the node's limits where these
+  were raised; else UserError naming the file. A range above the node's limits (a 0.4 m/s policy with
+  ``--max-linear 0.22`` for a TurtleBot3 Burger) is accepted and clamped, with one line saying so."""
+  out = []
+  for what, v, limit, train, flag in (
+    ("v_max", policy.v_max, max_linear, TRAINING_LIMITS[0], "--max-linear"),
+    ("w_max", policy.w_max, max_angular, TRAINING_LIMITS[1], "--max-angular"),
+  ):
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+      raise UserError(f"policy {policy.name}: its action range {what} = {v!r} is not a finite speed > 0; refused")
+    ceiling = max(limit, train)
+    if v > ceiling:
+      raise UserError(
+        f"policy {policy.name}: its action range {what} = {v:g} exceeds the node's limit {flag} {ceiling:g}; refused "
+        f"(raise {flag} to {v:g} if the robot may go that fast)"
+      )
+    if v > limit and log is not None:
+      log(f"aslam ros2 explore: the policy's {what} is {v:g}, its commands are clamped to {flag} {limit:g} (it drives slower than it was trained to)")
+    out.append(min(float(v), limit))
+  return out[0], out[1]
 
 
 def load_explorer(spec: str | Path) -> ExplorerPolicy:

@@ -36,7 +36,7 @@ from aslam.ros2 import msgs as M
 from aslam.ros2.convert import compose, make_scan, transform
 from aslam.ros2.transport import LATCHED_QOS, RELIABLE_QOS, SENSOR_QOS, TF_QOS, dds_topic, make_transport
 
-__all__ = ["SimRos2Config", "SimRobot", "sim_ros2"]
+__all__ = ["SimRos2Config", "SimRobot", "sim_config", "sim_ros2"]
 
 
 @dataclass(frozen=True)
@@ -64,15 +64,19 @@ class SimRos2Config:
   wait_for_cmd: bool = False
   """Hold the physics until the first /cmd_vel arrives (the topics are published meanwhile)."""
   transport: Literal["cyclone", "rclpy", "auto", "memory"] = "cyclone"
-  """'cyclone': DDS through cyclonedds (loopback only unless CYCLONEDDS_URI is set)."""
+  """'cyclone': DDS through cyclonedds on ``dds_interface``; 'rclpy' needs a sourced ROS 2 (its RMW's configuration)."""
+  dds_interface: str = "lo"
+  """The network interface DDS runs on, a name (lo, eth0, wlan0) or its IPv4 address; every DDS socket is
+  confined to it. Default: loopback, nothing leaves this machine; the robot's network when deploying;
+  'any': every interface (Cyclone's defaults or CYCLONEDDS_URI). docs/ros2.md#what-dds-exposes."""
   domain_id: int | None = None
   """DDS domain; None: $ROS_DOMAIN_ID or 0."""
 
   def __post_init__(self) -> None:
-    if not self.realtime_factor > 0:
-      raise ValueError(f"realtime_factor must be > 0, got {self.realtime_factor}")
-    if not self.cmd_timeout > 0:
-      raise ValueError(f"cmd_timeout must be > 0, got {self.cmd_timeout}")
+    if not (math.isfinite(self.realtime_factor) and 1e-3 <= self.realtime_factor <= 1e3):
+      raise ValueError(f"realtime_factor must be in [0.001, 1000], got {self.realtime_factor}")
+    if not (math.isfinite(self.cmd_timeout) and 1e-3 <= self.cmd_timeout <= 3600):
+      raise ValueError(f"cmd_timeout must be in [0.001, 3600] s, got {self.cmd_timeout}")
     if self.odom_origin not in ("spawn", "zero"):
       raise ValueError(f"odom_origin must be 'spawn' or 'zero', got {self.odom_origin!r}")
     for name in ("scan_topic", "odom_topic", "tf_topic", "tf_static_topic", "clock_topic", "cmd_vel_topic"):
@@ -207,6 +211,14 @@ class SimRobot:
     }
 
 
+def sim_config(scene: str, seed: int = 0, device: str = "cpu"):
+  """The simulator of ``aslam sim ros2``: one world of ``scene`` (its contact budget sized from the scene,
+  so a robot driven into a wall or a corner never fills it: ``aslam.sim.contacts``)."""
+  from aslam.sim import SimConfig
+
+  return SimConfig(scene=scene, seed=seed, device=device, num_envs=1)
+
+
 def sim_ros2(
   scene: str = "env2",
   spawn: tuple[float, float, float] | None = None,
@@ -225,16 +237,22 @@ def sim_ros2(
     seed: spawn sampling and sensor noise.
     device: Warp device of the simulation ('cpu' or 'cuda:0').
     config: topics, frames, pacing, transport.
-    summary_out: write a JSON summary (steps, contacts, path length, trajectory) here at the end.
+    summary_out: write a JSON summary (steps, contacts, path length, trajectory) here at the end (checked before
+      the start, written atomically).
   """
   import warp as wp
 
-  from aslam.sim import BatchSim, SimConfig
+  from aslam.safety import atomic_write_text, check_writable, require, require_int
+  from aslam.sim import BatchSim
 
+  require_int("--steps", steps, allow_none=True)
+  require(spawn is None or all(math.isfinite(v) for v in spawn), f"--spawn must be three finite numbers x y yaw, got {spawn}")
+  if summary_out is not None:
+    check_writable(summary_out, "--summary-out", is_file=True)  # before the run, not after it
   wp.config.quiet = True
   wp.config.log_level = wp.LOG_WARNING
-  sim = BatchSim(SimConfig(scene=scene, seed=seed, device=device, num_envs=1))
-  transport = make_transport(config.transport, config.domain_id, node_name="aslam_sim")
+  sim = BatchSim(sim_config(scene, seed, device))
+  transport = make_transport(config.transport, config.domain_id, node_name="aslam_sim", interface=config.dds_interface)
   robot = SimRobot(config, sim, transport, None if spawn is None else np.asarray(spawn, dtype=np.float64))
 
   def on_signal(signum, frame):
@@ -253,6 +271,6 @@ def sim_ros2(
     print(f"aslam sim ros2: stopped after {summary['steps']} steps, {summary['contacts']} contact steps, path {summary['path_length']:.2f} m")
     if summary_out is not None:
       Path(summary_out).parent.mkdir(parents=True, exist_ok=True)
-      Path(summary_out).write_text(json.dumps(summary))
+      atomic_write_text(summary_out, json.dumps(summary))
     transport.close()
   return summary

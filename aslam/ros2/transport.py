@@ -6,9 +6,15 @@ type, qos, callback)``. Implementations:
 - ``CycloneTransport`` (default): speaks DDS directly through the ``cyclonedds`` package, as
   ``rmw_cyclonedds_cpp`` does: ROS topic ``/x`` is DDS topic ``rt/x``, the types are those of
   ``aslam.ros2.msgs`` (DDS names ``pkg::msg::dds_::T_``, plain CDR / XCDR1), QoS as ROS sets it
-  (``QosProfile``). Cyclone is configured from ``CYCLONEDDS_URI`` when the user set it, else
-  with ``loopback_config()``: the loopback interface only, multicast off, unicast discovery
-  of peers on 127.0.0.1. Nothing leaves the machine unless the user configures it to.
+  (``QosProfile``). DDS runs on one network interface (``interface``, the nodes'
+  ``--dds-interface``): loopback by default (``loopback_config()``: multicast off, unicast
+  discovery of peers on 127.0.0.1), or the robot's network when deploying
+  (``interface_config()``: that interface only, multicast discovery as ROS 2 does). Cyclone
+  binds its receiving sockets to 0.0.0.0 whatever its configuration says (ddsi_udp.c), so
+  every socket it opens is then confined to the interface with SO_BINDTODEVICE
+  (``confine_sockets``): a datagram that arrives on another interface is not delivered. If
+  that fails the transport is refused. ``interface='any'``: Cyclone's own choice (or
+  ``CYCLONEDDS_URI``), every interface. Nothing leaves the machine unless the user asks.
 - ``RclpyTransport``: through rclpy, where a ROS 2 installation is sourced (``rclpy`` imports).
 - ``MemoryTransport``: in-process, every message serialized to CDR and decoded again on the
   way (tests of the nodes' logic without DDS; ``inject`` delivers raw bytes).
@@ -21,12 +27,14 @@ from __future__ import annotations
 
 import os
 import re
+import socket
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
 from aslam.ros2.msgs import OccupancyGrid, ros_type
+from aslam.safety import UserError
 
 __all__ = [
   "QosProfile",
@@ -39,9 +47,12 @@ __all__ = [
   "CycloneTransport",
   "MemoryTransport",
   "RclpyTransport",
+  "confine_sockets",
   "dds_topic",
+  "interface_config",
   "loopback_config",
   "make_transport",
+  "resolve_interface",
 ]
 
 
@@ -88,6 +99,99 @@ def loopback_config(max_participants: int = 32) -> str:
   )
 
 
+def _sockets_by_inode() -> dict[str, int]:
+  """This process's sockets: inode -> one of its file descriptors (from /proc/self/fd)."""
+  out: dict[str, int] = {}
+  try:
+    fds = os.listdir("/proc/self/fd")
+  except OSError:
+    return out
+  for fd in fds:
+    try:
+      target = os.readlink(f"/proc/self/fd/{fd}")
+    except OSError:
+      continue
+    if target.startswith("socket:["):
+      out.setdefault(target[8:-1], int(fd))
+  return out
+
+
+def _interface_address(name: str) -> str | None:
+  """IPv4 address of interface ``name`` (SIOCGIFADDR), None when it has none."""
+  import fcntl
+  import struct
+
+  with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+    try:
+      res = fcntl.ioctl(s.fileno(), 0x8915, struct.pack("256s", name.encode()[:15]))  # SIOCGIFADDR
+    except OSError:
+      return None
+  return socket.inet_ntoa(res[20:24])
+
+
+def resolve_interface(spec: str) -> tuple[str, str]:
+  """(name, IPv4 address) of the network interface ``spec``: a name ('lo', 'eth0') or one of its IPv4
+  addresses; UserError naming the interfaces of this machine otherwise."""
+  names = [n for _, n in socket.if_nameindex()]
+  if spec in names:
+    addr = _interface_address(spec)
+    if addr is None:
+      raise UserError(f"--dds-interface {spec}: the interface has no IPv4 address")
+    return spec, addr
+  for n in names:
+    if _interface_address(n) == spec:
+      return n, spec
+  raise UserError(f"--dds-interface {spec!r}: no interface of this machine has that name or IPv4 address (interfaces: {', '.join(names)}; or 'any')")
+
+
+def interface_config(name: str, max_participants: int = 32) -> str:
+  """Cyclone DDS configuration on the one interface ``name``: for the loopback interface ``loopback_config()``;
+  else that interface only, with ROS 2's multicast discovery (a robot's network)."""
+  if name == "lo" or _interface_address(name) == "127.0.0.1":
+    return loopback_config(max_participants)
+  return f"<CycloneDDS><Domain id='any'><General><Interfaces><NetworkInterface name='{name}'/></Interfaces></General></Domain></CycloneDDS>"
+
+
+def confine_sockets(inodes: set[str], name: str, address: str) -> list[tuple[str, int]]:
+  """Confines the sockets ``inodes`` of this process to interface ``name``: a socket bound to the wildcard
+  address gets SO_BINDTODEVICE (only datagrams that arrive on ``name`` reach it); one bound to another
+  address than ``address`` is an error. Returns the (address, port) of every socket checked; UserError
+  when one cannot be confined."""
+  fds = _sockets_by_inode()
+  seen = []
+  for inode in sorted(inodes):
+    fd = fds.get(inode)
+    if fd is None:
+      continue
+    try:
+      s = socket.socket(fileno=os.dup(fd))
+    except OSError:
+      continue
+    try:
+      if s.family not in (socket.AF_INET, socket.AF_INET6):
+        continue
+      host, port = s.getsockname()[:2]
+      seen.append((host, port))
+      if host in ("0.0.0.0", "::"):
+        try:
+          s.setsockopt(socket.SOL_SOCKET, getattr(socket, "SO_BINDTODEVICE", 25), name.encode())
+          ok = s.getsockopt(socket.SOL_SOCKET, getattr(socket, "SO_BINDTODEVICE", 25), 16).rstrip(b"\0") == name.encode()
+        except OSError as e:
+          ok, why = False, e.strerror or str(e)
+        else:
+          why = "the option did not hold"
+        if not ok:
+          raise UserError(
+            f"DDS: cannot confine Cyclone's socket {host}:{port} to interface {name} ({why}; Linux before 5.7 needs CAP_NET_RAW for it); "
+            "--dds-interface any runs DDS on every interface instead"
+          )
+      elif host not in (address, "127.0.0.1" if name == "lo" else address):
+        raise UserError(f"DDS: Cyclone bound a socket to {host}:{port}, outside interface {name} ({address})")
+    finally:
+      s.close()
+  return seen
+
+
 class Publisher(Protocol):
   def publish(self, msg: Any) -> None: ...
 
@@ -124,10 +228,13 @@ class CycloneTransport:
 
   Args:
     domain_id: the DDS domain (ROS_DOMAIN_ID); default: $ROS_DOMAIN_ID, else 0.
-    config: Cyclone XML; default: $CYCLONEDDS_URI when set, else ``loopback_config()``.
+    config: Cyclone XML; default: ``interface_config(interface)``; with interface 'any' $CYCLONEDDS_URI or Cyclone's defaults.
+    interface: the network interface (name or IPv4 address) every socket is confined to; 'any': none.
   """
 
-  def __init__(self, domain_id: int | None = None, config: str | None = None):
+  def __init__(self, domain_id: int | None = None, config: str | None = None, interface: str = "lo", log=None):
+    import sys
+
     from cyclonedds.domain import Domain, DomainParticipant
 
     if domain_id is None:
@@ -138,14 +245,33 @@ class CycloneTransport:
         raise ValueError(f"ROS_DOMAIN_ID must be an integer, got {env!r}") from None
     if not 0 <= domain_id <= 232:
       raise ValueError(f"DDS domain id must be in 0..232 (ROS 2's range), got {domain_id}")
+    target = None if interface == "any" else resolve_interface(interface)
     if config is None:
-      config = os.environ.get("CYCLONEDDS_URI") or loopback_config()
+      if target is None:
+        config = os.environ.get("CYCLONEDDS_URI") or None
+      else:
+        if os.environ.get("CYCLONEDDS_URI"):
+          (log or (lambda m: print(m, file=sys.stderr)))(
+            f"aslam: CYCLONEDDS_URI is not used: DDS runs on --dds-interface {interface} (--dds-interface any uses it)"
+          )
+        config = interface_config(target[0])
     self.domain_id = domain_id
     self.config = config
-    self._domain = Domain(domain_id, config)
-    self._participant = DomainParticipant(domain_id)
     self._topics: dict[str, Any] = {}
     self._entities: list[Any] = []
+    self.interface = target
+    """(name, IPv4 address) of the interface every DDS socket is confined to; None: any."""
+    before = set(_sockets_by_inode())
+    self._domain = Domain(domain_id, config) if config is not None else Domain(domain_id)
+    self._participant = DomainParticipant(domain_id)
+    self.sockets: list[tuple[str, int]] = []
+    """(address, port) of the sockets Cyclone opened for this transport."""
+    if target is not None:
+      try:
+        self.sockets = confine_sockets(set(_sockets_by_inode()) - before, *target)
+      except BaseException:
+        self.close()
+        raise
 
   def _qos(self, qos: QosProfile):
     from cyclonedds.core import Policy, Qos
@@ -392,9 +518,10 @@ class RclpyTransport:
     self._node.destroy_node()
 
 
-def make_transport(kind: str = "cyclone", domain_id: int | None = None, node_name: str = "aslam") -> Transport:
-  """'cyclone' (DDS through cyclonedds), 'rclpy' (needs a sourced ROS 2), 'auto' (rclpy when it
-  imports, else cyclone) or 'memory' (in-process)."""
+def make_transport(kind: str = "cyclone", domain_id: int | None = None, node_name: str = "aslam", interface: str = "lo") -> Transport:
+  """'cyclone' (DDS through cyclonedds, on ``interface``), 'rclpy' (needs a sourced ROS 2; its RMW's own
+  configuration, ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST set by default when ``interface`` is loopback),
+  'auto' (rclpy when it imports, else cyclone) or 'memory' (in-process)."""
   if kind == "auto":
     try:
       import rclpy  # type: ignore[import-not-found]  # noqa: F401
@@ -403,8 +530,11 @@ def make_transport(kind: str = "cyclone", domain_id: int | None = None, node_nam
     except ImportError:
       kind = "cyclone"
   if kind == "cyclone":
-    return CycloneTransport(domain_id)
+    return CycloneTransport(domain_id, interface=interface)
   if kind == "rclpy":
+    if interface in ("lo", "127.0.0.1"):  # the ROS 2 way to keep a node on this machine (Humble: ROS_LOCALHOST_ONLY)
+      os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+      os.environ.setdefault("ROS_LOCALHOST_ONLY", "1")
     try:
       return RclpyTransport(node_name)
     except ImportError as e:

@@ -3,7 +3,9 @@ hooks, and the live Foxglove view on loopback."""
 
 from __future__ import annotations
 
+import json
 import math
+import os
 import socket
 import time
 from pathlib import Path
@@ -147,3 +149,201 @@ def test_live_view_listens_on_loopback_only_and_stops():
     time.sleep(0.1)
   assert not _listening(port), "the server stopped"
   assert math.isfinite(port)
+
+
+# --- issue 25: the open-file limit, interrupted recordings, clashing names ----------------------------
+
+
+def test_the_open_file_limit_fails_before_the_run(tmp_path, monkeypatch, capsys):
+  """Issue 25 item 6: with ``ulimit -n 256`` and ``--runs 300`` the recording hit EMFILE half-way (an
+  AttributeError followed, 251 bags without metadata.yaml). Now one line names the limit before anything runs."""
+  import resource
+
+  from aslam.cli import main
+
+  monkeypatch.setattr(resource, "getrlimit", lambda which: (256, 256))  # what `ulimit -n 256` gives
+  args = ["eval", "--agent", "random", "--scenes", "env2", "--runs", "300", "--steps", "2", "--device", "cpu"]
+  with pytest.raises(SystemExit) as e:
+    main([*args, "--record", str(tmp_path / "bags"), "--out-root", str(tmp_path / "out")])
+  err = capsys.readouterr().err.strip().splitlines()
+  assert e.value.code == 2 and len(err) == 1 and "open files" in err[0] and "256" in err[0] and "ulimit -n" in err[0], err
+  assert not (tmp_path / "bags").exists() and not (tmp_path / "out").exists()
+
+
+def test_an_existing_bag_refuses_the_evaluation_before_it_runs(tmp_path, capsys):
+  """A clash with an earlier recording is found before the first run, not after it."""
+  from aslam.cli import main
+
+  (tmp_path / "bags" / "random_env2_run001").mkdir(parents=True)
+  with pytest.raises(SystemExit) as e:
+    main(["eval", "--agent", "random", "--scenes", "env2", "--runs", "2", "--steps", "2", "--device", "cpu", "--record", str(tmp_path / "bags")])
+  err = capsys.readouterr().err
+  assert e.value.code == 2 and "random_env2_run001 exists already" in err and len(err.strip().splitlines()) == 1, err
+
+
+@pytest.mark.slow
+def test_the_open_file_limit_in_a_shell_with_ulimit(tmp_path):
+  """Issue 25 item 6: with ``ulimit -n 256`` and ``--runs 300`` the recording hit EMFILE half-way (an
+  AttributeError followed, 251 bags without metadata.yaml). Now one line names the limit before anything runs."""
+  import subprocess
+  import sys
+
+  root = Path(__file__).resolve().parent.parent
+  env = {**os.environ, "PYTHONPATH": str(root) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+  cmd = (
+    f"ulimit -n 256 && exec {sys.executable} -m aslam eval --agent random --scenes env2 --runs 300 --steps 2 --device cpu "
+    f"--record {tmp_path / 'bags'} --out-root {tmp_path / 'out'}"
+  )
+  p = subprocess.run(["bash", "-c", cmd], capture_output=True, text=True, env=env, timeout=300)
+  err = [ln for ln in p.stderr.splitlines() if ln.strip() and not ln.startswith("Warp")]
+  assert p.returncode == 2 and len(err) == 1 and "open files" in err[0] and "256" in err[0] and "ulimit -n" in err[0], p.stderr[-2000:]
+  assert not (tmp_path / "bags").exists() and not (tmp_path / "out").exists()
+
+
+def test_the_soft_open_file_limit_is_raised_when_the_hard_one_allows():
+  import resource
+
+  from aslam.ros2.record import FILE_MARGIN, FILES_PER_BAG, check_file_budget
+
+  soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+  open_now = len(os.listdir("/proc/self/fd"))
+  need = open_now + FILES_PER_BAG * 300 + FILE_MARGIN
+  if hard != resource.RLIM_INFINITY and hard < need + 10:
+    pytest.skip(f"the hard open-file limit {hard} is below what the test needs")
+  try:
+    resource.setrlimit(resource.RLIMIT_NOFILE, (open_now + 20, hard))
+    check_file_budget(300)
+    assert resource.getrlimit(resource.RLIMIT_NOFILE)[0] >= need - 5
+  finally:
+    resource.setrlimit(resource.RLIMIT_NOFILE, (soft, hard))
+
+
+class _Interrupting:
+  """A random agent whose user presses Ctrl-C at step ``at``."""
+
+  def __init__(self, at: int):
+    from aslam.agents import RandomAgent
+
+    self.inner, self.at, self.t = RandomAgent(seed=0), at, 0
+    self.name = "random"
+
+  def base_env_config(self):
+    return self.inner.base_env_config()
+
+  def reset(self, env):
+    self.inner.reset(env)
+
+  def act(self, env):
+    self.t += 1
+    if self.t == self.at:
+      raise KeyboardInterrupt
+    return self.inner.act(env)
+
+
+def test_an_interrupted_recording_leaves_no_bag_and_a_rerun_works(tmp_path):
+  """Issue 25 (low): Ctrl-C during ``eval --record`` left bags without metadata.yaml and a re-run failed
+  with 'exists already'. Every bag left behind is complete or removed."""
+  from aslam.agents import RandomAgent
+  from aslam.eval.run import EvalOptions, evaluate_scene
+
+  opts = EvalOptions(runs=2, steps=4, device="cpu", slam="toy", record=tmp_path / "bags")
+  with pytest.raises(KeyboardInterrupt):
+    evaluate_scene(_Interrupting(at=3), "env2", opts)
+  assert list((tmp_path / "bags").iterdir()) == [], "nothing half-written is left"
+  evaluate_scene(RandomAgent(seed=0), "env2", opts)
+  bags = sorted((tmp_path / "bags").iterdir())
+  assert [b.name for b in bags] == ["random_env2_run000", "random_env2_run001"]
+  for b in bags:
+    assert (b / "metadata.yaml").is_file() and len(_read(b)[0]["/scan"]) == 5
+
+
+def test_a_recorder_that_fails_half_way_removes_its_bags(env, tmp_path, monkeypatch):
+  """A failure while the bags are opened (EMFILE on the second, say) leaves none of them; no AttributeError."""
+  from aslam.ros2 import record as R
+
+  real, made = R.BagWriter, []
+
+  def flaky(path, *a, **kw):
+    if made:
+      raise OSError(24, "Too many open files")
+    made.append(path)
+    return real(path, *a, **kw)
+
+  monkeypatch.setattr(R, "BagWriter", flaky)
+  env.reset()
+  with pytest.raises(OSError, match="Too many open files"):
+    EnvRecorder(tmp_path, env, "x")
+  assert list(tmp_path.iterdir()) == []
+
+
+def test_clashing_names_get_labels_of_their_own():
+  from aslam.eval.run import bag_name, unique_labels
+
+  assert unique_labels(["random", "random", "a b", "a-b", "x"]) == ["random", "random-2", "a b", "a-b-2", "x"]
+  assert len({bag_name(a, s) for a in unique_labels(["ppo", "ppo"]) for s in unique_labels(["room", "room"])}) == 4
+
+
+@pytest.mark.slow
+def test_clashing_agent_and_scene_names_get_their_own_bags_and_figures(tmp_path):
+  """Issue 25 (low): two agents or two scenes with the same name under --record aborted the evaluation
+  ('exists already'); same-stem scenes from different folders overwrote each other's figures."""
+  from aslam.cli import main
+
+  room = (
+    '<mujoco><worldbody><geom type="box" pos="0 1.2 .25" size="1.3 .1 .25" contype="1" conaffinity="2"/>'
+    '<geom type="box" pos="0 -1.2 .25" size="1.3 .1 .25" contype="1" conaffinity="2"/><geom type="box" pos="1.2 0 .25" size=".1 1.3 .25" contype="1" conaffinity="2"/>'
+    '<geom type="box" pos="-1.2 0 .25" size=".1 1.3 .25" contype="1" conaffinity="2"/>{extra}</worldbody></mujoco>'
+  )
+  for sub, extra in (("a", ""), ("b", '<geom type="box" pos="0.6 0.6 .25" size=".1 .1 .25" contype="1" conaffinity="2"/>')):
+    (tmp_path / sub).mkdir()
+    (tmp_path / sub / "room.xml").write_text(room.format(extra=extra))
+  scenes = f"{tmp_path / 'a' / 'room.xml'},{tmp_path / 'b' / 'room.xml'}"
+  args = ["eval", "--agent", "random,random", "--scenes", scenes, "--runs", "1", "--steps", "3", "--device", "cpu", "--slam", "toy"]
+  main([*args, "--record", str(tmp_path / "bags"), "--out-root", str(tmp_path / "out"), "--name", "t", "--max-lag", "1"])
+  bags = sorted(b.name for b in (tmp_path / "bags").iterdir())
+  assert bags == ["random-2_room-2_run000", "random-2_room_run000", "random_room-2_run000", "random_room_run000"]
+  out = tmp_path / "out" / "t"
+  assert (out / "coverage_room.png").is_file() and (out / "coverage_room-2.png").is_file()
+  data = json.loads((out / "metrics.json").read_text())
+  assert [(r["agent"], r["scene"]) for r in data["results"]] == [
+    ("random", "room"),
+    ("random-2", "room"),
+    ("random", "room-2"),
+    ("random-2", "room-2"),
+  ]
+
+
+def test_live_with_the_port_taken_is_one_line_and_leaves_nothing(env, monkeypatch, tmp_path):
+  """Issue 25 (low): ``play --live`` with port 8765 taken gave a traceback and left an empty /tmp/aslam_live_*;
+  there was no port option. Now: a UserError naming the port and --live-port, no temporary folder left."""
+  import tempfile
+
+  from aslam.ros2.record import open_recorder
+  from aslam.safety import UserError
+
+  monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))  # where mkdtemp puts aslam_live_*
+  pytest.importorskip("foxglove")
+  with socket.socket() as busy:
+    busy.bind(("127.0.0.1", 0))
+    busy.listen()
+    port = busy.getsockname()[1]
+    env.reset()
+    with pytest.raises(UserError, match=f"127.0.0.1:{port}.*--live-port"):
+      open_recorder(None, env, "play_x", envs=[0], live=True, live_port=port)
+  assert list(tmp_path.iterdir()) == []
+  rec = open_recorder(None, env, "play_x", envs=[0], live=True, live_port=0)  # any free port
+  try:
+    assert rec.live.port > 0
+  finally:
+    rec.abort()
+  assert list(tmp_path.iterdir()) == []
+
+
+def test_play_and_eval_have_a_live_port_option(tmp_path, capsys):
+  from aslam.cli import main
+
+  for cmd in (["play", "--checkpoint", "env1_uncertainty"], ["eval", "--agent", "random"]):
+    with pytest.raises(SystemExit) as e:
+      main([*cmd, "--live-port", "70000", "--steps", "1"])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "--live-port" in err and len(err.strip().splitlines()) == 1, err

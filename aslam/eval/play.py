@@ -11,6 +11,7 @@ osmesa, and imageio or an ffmpeg binary).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import shutil
 import subprocess
@@ -141,6 +142,16 @@ class _Mirror:
     self.mujoco.mj_forward(self.model, self.data)
 
 
+@contextlib.contextmanager
+def _aborting(rec):
+  """Within the block an error, Ctrl-C or SIGTERM removes the recorder's bags (none is left half-written)."""
+  try:
+    yield
+  except BaseException:
+    rec.abort()
+    raise
+
+
 def play(
   checkpoint: Path,
   steps: int = 3000,
@@ -156,6 +167,7 @@ def play(
   stochastic: bool = False,
   record: Path | None = None,
   live: bool = False,
+  live_port: int = 8765,
 ) -> dict[str, Any]:
   """Roll out a trained policy headless and write a PNG of the SLAM map with the trajectories.
 
@@ -175,13 +187,16 @@ def play(
     stochastic: sample actions instead of taking the mean.
     record: write the rollout of env 0 as a rosbag2 (MCAP) under this folder (scan, odom, tf, ground
       truth, SLAM pose with covariance, map; docs/ros2.md).
-    live: serve the rollout live to Foxglove on ws://127.0.0.1:8765 (needs foxglove-sdk).
+    live: serve the rollout live to Foxglove on ws://127.0.0.1:<live_port> (needs foxglove-sdk).
+    live_port: the live view's TCP port on 127.0.0.1 (0: any free one).
   """
-  from aslam.safety import check_writable, output_beside, require_int
+  from aslam.safety import check_writable, output_beside, require, require_int
   from aslam.warp_util import default_device
 
   require_int("--steps", steps)
   require_int("--num-envs", num_envs)
+  require_int("--live-port", live_port, minimum=0)
+  require(live_port <= 65535, f"--live-port must be a TCP port 0..65535, got {live_port}")
   path = find_checkpoint(str(checkpoint))
   dev = device or default_device()
   actor, cfg, _ = load_policy(path, device=dev)
@@ -225,10 +240,10 @@ def play(
   actor.reset()
   from aslam.ros2.record import open_recorder
 
-  rec = open_recorder(record, env, f"play_{path.stem}_{scene_name}", envs=[0], live=live)
+  rec = open_recorder(record, env, f"play_{path.stem}_{scene_name}", envs=[0], live=live, live_port=live_port)
   gt, est, us = [env.sim.pose[0].cpu().numpy().copy()], [env.est_pose[0].cpu().numpy().copy()], []
   ret, collided, taken = 0.0, False, 0
-  with torch.inference_mode():
+  with torch.inference_mode(), _aborting(rec):
     for _ in range(steps):
       taken += 1
       actions = actor(obs, stochastic_output=stochastic)

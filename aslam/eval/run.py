@@ -95,7 +95,9 @@ class EvalOptions:
   """Write one rosbag2 (MCAP) per run under this folder: scan, odom, tf, ground truth, SLAM pose with
   covariance, map (``aslam.ros2.record``; docs/ros2.md)."""
   live: bool = False
-  """Serve the first run of each agent and scene live to Foxglove on ws://127.0.0.1:8765 (needs foxglove-sdk)."""
+  """Serve the first run of each agent and scene live to Foxglove on ws://127.0.0.1:<live_port> (needs foxglove-sdk)."""
+  live_port: int = 8765
+  """TCP port of the live view on 127.0.0.1 (0: any free one)."""
 
 
 @dataclass
@@ -204,8 +206,14 @@ def spawn_starts(env: ActiveSlamEnv, runs: int, seed: int) -> np.ndarray:
   return pool[idx].astype(np.float64)
 
 
-def evaluate_scene(agent, scene: str, opts: EvalOptions, starts: np.ndarray | None = None, log=print) -> SceneResult:
-  """Runs ``opts.runs`` episodes of ``agent`` in ``scene`` in parallel; ``starts`` (runs, 3) fixes the spawn poses."""
+def evaluate_scene(
+  agent, scene: str, opts: EvalOptions, starts: np.ndarray | None = None, log=print, label: str | None = None, scene_label: str | None = None
+) -> SceneResult:
+  """Runs ``opts.runs`` episodes of ``agent`` in ``scene`` in parallel; ``starts`` (runs, 3) fixes the spawn poses.
+  ``label`` / ``scene_label``: the agent's and the scene's names in the results and bag names (default: the
+  agent's name, the scene file's stem; ``eval`` makes them unique)."""
+  label = label or agent.name
+  scene_label = scene_label or Path(str(scene)).stem
   from aslam.warp_util import default_device
 
   device = opts.device or default_device()
@@ -245,7 +253,7 @@ def evaluate_scene(agent, scene: str, opts: EvalOptions, starts: np.ndarray | No
   curve_steps.append(0)
   from aslam.ros2.record import open_recorder
 
-  rec = open_recorder(opts.record, env, f"{_slug(agent.name)}_{Path(str(scene)).stem}", live=opts.live)
+  rec = open_recorder(opts.record, env, bag_name(label, scene_label), live=opts.live, live_port=opts.live_port)
   t0 = time.perf_counter()
 
   def record(t: int, active: torch.Tensor) -> None:
@@ -261,10 +269,14 @@ def evaluate_scene(agent, scene: str, opts: EvalOptions, starts: np.ndarray | No
       ex = 100.0 * float(seen.explored(free_t).mean())
       running = int((active & ~env.terminated).sum())
       log(
-        f"  {agent.name} {Path(str(scene)).stem}: step {t}/{steps}, {running}/{n} running, explored {ex:.1f}% (mean), {(time.perf_counter() - t0) / t * 1e3:.0f} ms/step"
+        f"  {label} {scene_label}: step {t}/{steps}, {running}/{n} running, explored {ex:.1f}% (mean), {(time.perf_counter() - t0) / t * 1e3:.0f} ms/step"
       )
 
-  last = drive(env, agent, steps, record)
+  try:
+    last = drive(env, agent, steps, record)
+  except BaseException:  # an error, Ctrl-C, SIGTERM: no bag is left without its metadata
+    rec.abort()
+    raise
   for p in rec.close():
     log(f"  bag: {p}")
   if last < steps:  # every run ended early: pad the records with the final state
@@ -308,8 +320,8 @@ def evaluate_scene(agent, scene: str, opts: EvalOptions, starts: np.ndarray | No
   else:
     best_map, extent = np.zeros((0, 0), np.float32), raster.extent
   return SceneResult(
-    agent=agent.name,
-    scene=Path(str(scene)).stem,
+    agent=label,
+    scene=scene_label,
     starts=np.asarray(starts),
     length=length,
     collided=collided,
@@ -460,6 +472,26 @@ def _slug(s: str) -> str:
   return re.sub(r"[^A-Za-z0-9_.-]+", "-", s).strip("-")
 
 
+def bag_name(agent_label: str, scene_label: str) -> str:
+  """The recording name (``--record``) of one agent on one scene: its bags are ``<name>_run<k>``."""
+  return f"{_slug(agent_label)}_{_slug(scene_label)}"
+
+
+def unique_labels(names: list[str]) -> list[str]:
+  """``names`` made unique where they clash as file names (the same slug): later ones get '-2', '-3', ...
+  (two checkpoints named alike, scenes with the same file stem from different folders)."""
+  out: list[str] = []
+  taken: set[str] = set()
+  for n in names:
+    cand, k = n, 1
+    while _slug(cand).lower() in taken:
+      k += 1
+      cand = f"{n}-{k}"
+    taken.add(_slug(cand).lower())
+    out.append(cand)
+  return out
+
+
 def eval(
   agent: tuple[str, ...] = ("frontier",),
   scenes: str = "env2,env3,warehouse",
@@ -494,6 +526,8 @@ def eval(
   require_int("--curve-every", o.curve_every)
   require_int("--max-lag", o.max_lag, minimum=0)
   require_int("--torch-threads", torch_threads, allow_none=True)
+  require_int("--live-port", o.live_port, minimum=0)
+  require(o.live_port <= 65535, f"--live-port must be a TCP port 0..65535, got {o.live_port}")
   for flag, v in (("--collision-range", o.collision_range), ("--spawn-clearance", o.spawn_clearance), ("--spawn-margin", o.spawn_margin)):
     require(v >= 0, f"{flag} must be >= 0, got {v}")
   require(bool([s for a in agent for s in a.split(",") if s]), "--agent: give at least one agent (random, frontier or a checkpoint)")
@@ -526,16 +560,27 @@ def eval(
   if not ok_scenes:
     raise SystemExit("aslam eval: no scene to evaluate")
   agents = [make_agent(s, device=dev, seed=seed, frontier=opts.frontier, stochastic=opts.stochastic) for s in specs]
-  label = name or "-".join(_slug(a.name) for a in agents)
+  agent_labels = unique_labels([a.name for a in agents])
+  scene_labels = unique_labels([Path(str(s)).stem for s in ok_scenes])
+  if opts.record is not None:  # before any run: a clash or a full open-file table would end the evaluation half-way
+    from aslam.ros2.record import bag_paths, check_file_budget
+
+    check_writable(opts.record, "--record")
+    for sl in scene_labels:
+      for al in agent_labels:
+        for p in bag_paths(opts.record, bag_name(al, sl), range(n_runs)):
+          require(not p.exists(), f"--record: {p} exists already (recordings are never overwritten); pick another --record folder")
+    check_file_budget(n_runs)
+  label = name or "-".join(_slug(a) for a in agent_labels)
   out = Path(out_root) / label
   check_writable(out, "results folder")
   date = datetime.datetime.now().isoformat(timespec="seconds")
-  print(f"aslam eval -> {out}: agents {[a.name for a in agents]}, scenes {ok_scenes}, {n_runs} runs x {steps} steps, seed {seed}, device {dev}")
+  print(f"aslam eval -> {out}: agents {agent_labels}, scenes {ok_scenes}, {n_runs} runs x {steps} steps, seed {seed}, device {dev}")
   results: list[SceneResult] = []
   starts: dict[str, np.ndarray] = {}
-  for s in ok_scenes:
-    for a in agents:
-      r = evaluate_scene(a, s, opts, starts=starts.get(s))
+  for s, sl in zip(ok_scenes, scene_labels):
+    for a, al in zip(agents, agent_labels):
+      r = evaluate_scene(a, s, opts, starts=starts.get(s), label=al, scene_label=sl)
       starts.setdefault(s, r.starts)
       results.append(r)
       agg = r.aggregate()
@@ -549,7 +594,7 @@ def eval(
     "commit": _git_commit(),
     "device": dev,
     "device_name": device_name,
-    "agents": [a.name for a in agents],
+    "agents": agent_labels,
     "agent_specs": specs,
     "scenes": ok_scenes,
     "options": dataclasses.asdict(opts),

@@ -21,10 +21,18 @@ A run's bag gets no messages after the run ended (``step(active)``). The bytes a
 the DDS transport sends (``aslam.ros2.msgs``). ``live=True`` also serves the first run's
 messages to Foxglove over a WebSocket bound to 127.0.0.1 (``foxglove-sdk``; open
 ``ws://127.0.0.1:<port>`` in Foxglove).
+
+Every bag left behind is complete: each is written inside a hidden staging folder beside it
+(``.<name>.tmp<pid>/<name>``) and moved into place by ``close()``; ``abort()`` (an error, Ctrl-C,
+SIGTERM) removes the staging folders, and a later recorder removes those of a killed process.
+One bag holds one open file while it is written: ``check_file_budget`` makes room for them under
+the open-file limit (raising the soft limit up to the hard one) or refuses before anything starts.
 """
 
 from __future__ import annotations
 
+import os
+import shutil
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -34,7 +42,39 @@ from aslam.ros2 import msgs as M
 from aslam.ros2.convert import compose, make_scan, map_to_odom, occupancy_grid, pose_covariance_ros, transform
 from aslam.ros2.transport import LATCHED_QOS, RELIABLE_QOS, SENSOR_QOS, TF_QOS, QosProfile
 
-__all__ = ["BagWriter", "EnvRecorder", "LiveView", "open_recorder", "TOPICS"]
+__all__ = ["BagWriter", "EnvRecorder", "LiveView", "check_file_budget", "open_recorder", "TOPICS"]
+
+FILES_PER_BAG = 2
+"""Open files one bag writer may hold (its MCAP file, and one for the metadata when it closes)."""
+FILE_MARGIN = 64
+"""Open files kept free for everything else of the process (Python, torch, Warp, the figures)."""
+
+
+def check_file_budget(bags: int, what: str = "--record") -> None:
+  """Makes sure ``bags`` bag writers can be open at once: raises the soft open-file limit (RLIMIT_NOFILE)
+  up to the hard one when needed, else UserError naming the limit (before any bag exists)."""
+  try:
+    import resource
+  except ImportError:  # not a POSIX system: nothing to check
+    return
+  from aslam.safety import UserError
+
+  try:
+    open_now = len(os.listdir("/proc/self/fd"))
+  except OSError:
+    open_now = 32
+  need = open_now + FILES_PER_BAG * bags + FILE_MARGIN
+  soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+  if soft == resource.RLIM_INFINITY or need <= soft:
+    return
+  if hard == resource.RLIM_INFINITY or need <= hard:
+    resource.setrlimit(resource.RLIMIT_NOFILE, (need, hard))
+    return
+  raise UserError(
+    f"{what}: {bags} bags need about {need} open files at once, more than this process's limit of {hard} "
+    f"(ulimit -n: soft {soft}, hard {hard}); raise it (ulimit -n {need}) or record fewer runs"
+  )
+
 
 TOPICS: dict[str, tuple[type, QosProfile]] = {
   "/scan": (M.LaserScan, SENSOR_QOS),
@@ -75,13 +115,20 @@ class LiveView:
   """A Foxglove WebSocket server on 127.0.0.1 with one CDR channel per topic (``foxglove-sdk``)."""
 
   def __init__(self, port: int = 8765, topics: dict[str, tuple[type, QosProfile]] = TOPICS):
+    from aslam.safety import UserError
+
+    if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
+      raise UserError(f"--live-port must be a TCP port 0..65535 (0: any free one), got {port!r}")
     try:
       import foxglove
     except ImportError as e:
       raise ImportError(f"--live needs the foxglove-sdk package (pip install foxglove-sdk): {e}") from e
     ts = _typestore()
     self._ctx = foxglove.Context()
-    self.server = foxglove.start_server(name="aslam", host="127.0.0.1", port=port, context=self._ctx)
+    try:
+      self.server = foxglove.start_server(name="aslam", host="127.0.0.1", port=port, context=self._ctx)
+    except RuntimeError as e:  # FoxgloveError: the port is taken, ...
+      raise UserError(f"--live: cannot serve on 127.0.0.1:{port} ({e}); pick another with --live-port (0: any free one)") from None
     self.port = self.server.port
     self._channels = {}
     for topic, (cls, _) in topics.items():
@@ -131,16 +178,25 @@ class EnvRecorder:
   and ``close()`` at the end."""
 
   def __init__(self, root: Path, env, name: str, envs: Sequence[int] | None = None, map_every: int = 10, live: bool = False, live_port: int = 8765):
+    from aslam.safety import clean_stale_tmp, tmp_name
+
     if map_every < 1:
       raise ValueError(f"map_every must be >= 1, got {map_every}")
     self.env, self.map_every = env, map_every
     self.envs = list(range(env.num_envs)) if envs is None else [int(i) for i in envs]
+    self.writers: list[BagWriter] = []
+    self.live = None
+    self._map_t = dict.fromkeys(self.envs, -1.0)
+    self._last_t = dict.fromkeys(self.envs, 0.0)
     root = Path(root)
-    root.mkdir(parents=True, exist_ok=True)
-    self.paths = [root / f"{name}_run{i:03d}" for i in self.envs]
+    self.paths = bag_paths(root, name, self.envs)
     for p in self.paths:
       if p.exists():
         raise FileExistsError(f"{p} exists already: recordings are never overwritten; pick another --record folder")
+    check_file_budget(len(self.paths))
+    root.mkdir(parents=True, exist_ok=True)
+    clean_stale_tmp(root)  # the staging folders of a recorder that was killed
+    self._staging = [tmp_name(p) for p in self.paths]
     sim = env.sim
     self.dt = sim.cfg.control_dt
     self.lidar = sim.cfg.lidar
@@ -148,24 +204,22 @@ class EnvRecorder:
     self.has_map = hasattr(env.slam, "logodds")
     self.has_cov = hasattr(env.slam, "cov")
     self.step_count = 0
-    self.live = LiveView(live_port) if live else None
-    self.writers: list[BagWriter] = []
     try:
-      for p in self.paths:
-        self.writers.append(BagWriter(p))
-    except Exception:
-      self.close()
+      self.live = LiveView(live_port) if live else None
+      for p, stage in zip(self.paths, self._staging):
+        stage.mkdir()
+        self.writers.append(BagWriter(stage / p.name))
+      pose = sim.pose.cpu().numpy().astype(np.float64)
+      self.odom = {i: pose[i].copy() for i in self.envs}
+      self._ended = dict.fromkeys(self.envs, False)
+      st = transform("base_footprint", "base_scan", np.array([self.mount[0], self.mount[1], 0.0]), 0.0)
+      st.transform.translation.z = float(self.mount[2])
+      for k, _ in enumerate(self.envs):
+        self._write(k, "/tf_static", M.TFMessage(transforms=[st]), 0.0)
+      self._record(np.ones(env.num_envs, dtype=bool), 0.0, first=True)
+    except BaseException:
+      self.abort()
       raise
-    pose = sim.pose.cpu().numpy().astype(np.float64)
-    self.odom = {i: pose[i].copy() for i in self.envs}
-    self._ended = dict.fromkeys(self.envs, False)
-    self._last_t = dict.fromkeys(self.envs, 0.0)
-    self._map_t = dict.fromkeys(self.envs, -1.0)
-    st = transform("base_footprint", "base_scan", np.array([self.mount[0], self.mount[1], 0.0]), 0.0)
-    st.transform.translation.z = float(self.mount[2])
-    for k, _ in enumerate(self.envs):
-      self._write(k, "/tf_static", M.TFMessage(transforms=[st]), 0.0)
-    self._record(np.ones(env.num_envs, dtype=bool), 0.0, first=True)
 
   def _write(self, k: int, topic: str, msg, t: float) -> None:
     data = self.writers[k].write(topic, msg, t)
@@ -219,18 +273,40 @@ class EnvRecorder:
         self._ended[i] = True
 
   def close(self) -> list[Path]:
-    """Writes the final map of every run, closes the bags; returns their paths."""
-    if self.writers and self.has_map:
-      for k, i in enumerate(self.envs):  # each run's final map, at the run's last time
-        if self._map_t[i] != self._last_t[i]:
-          self._write_map(k, i, self._last_t[i])
+    """Writes the final map of every run, closes the bags and moves them into place; returns their paths.
+    Any error on the way removes every bag of this recorder (``abort``)."""
+    try:
+      if self.writers and self.has_map:
+        for k, i in enumerate(self.envs):  # each run's final map, at the run's last time
+          if self._map_t[i] != self._last_t[i]:
+            self._write_map(k, i, self._last_t[i])
+      while self.writers:
+        self.writers.pop(0).close()
+      for p, stage in zip(self.paths, self._staging):
+        os.replace(stage / p.name, p)
+        stage.rmdir()
+    except BaseException:
+      self.abort()
+      raise
+    self._close_live()
+    return self.paths
+
+  def abort(self) -> None:
+    """Closes and removes every bag of this recorder (none is left half-written), and the live view."""
     for w in self.writers:
-      w.close()
+      try:
+        w.close()
+      except Exception:
+        pass
     self.writers = []
+    for stage in getattr(self, "_staging", []):
+      shutil.rmtree(stage, ignore_errors=True)
+    self._close_live()
+
+  def _close_live(self) -> None:
     if self.live is not None:
       self.live.close()
       self.live = None
-    return self.paths
 
 
 def _odometry(frame: str, p: np.ndarray, ts: M.Time, twist: M.TwistWithCovariance) -> M.Odometry:
@@ -242,6 +318,11 @@ def _odometry(frame: str, p: np.ndarray, ts: M.Time, twist: M.TwistWithCovarianc
   )
 
 
+def bag_paths(root: Path, name: str, envs: Sequence[int]) -> list[Path]:
+  """Where the bags of runs ``envs`` of the recording ``name`` go: ``root/<name>_run<k>``."""
+  return [Path(root) / f"{name}_run{int(i):03d}" for i in envs]
+
+
 class _NoRecorder:
   def step(self, active=None) -> None:
     pass
@@ -249,14 +330,36 @@ class _NoRecorder:
   def close(self) -> list[Path]:
     return []
 
+  def abort(self) -> None:
+    pass
 
-def open_recorder(root: Path | None, env, name: str, envs: Sequence[int] | None = None, live: bool = False) -> EnvRecorder | _NoRecorder:
-  """An ``EnvRecorder`` writing under ``root`` (and a live view with ``live``), or one that does nothing when
-  ``root`` is None and ``live`` is off (with ``live`` alone the bags go to a temporary folder)."""
+
+class _TempRecorder(EnvRecorder):
+  """``--live`` without ``--record``: the bags go to a temporary folder (``aslam_live_*``), removed when the run fails."""
+
+  def __init__(self, env, name: str, envs, live_port: int):
+    import tempfile
+
+    self._tmp_root = Path(tempfile.mkdtemp(prefix="aslam_live_"))
+    try:
+      super().__init__(self._tmp_root, env, name, envs=envs, live=True, live_port=live_port)
+    except BaseException:
+      shutil.rmtree(self._tmp_root, ignore_errors=True)
+      raise
+
+  def abort(self) -> None:
+    super().abort()
+    shutil.rmtree(self._tmp_root, ignore_errors=True)
+
+
+def open_recorder(
+  root: Path | None, env, name: str, envs: Sequence[int] | None = None, live: bool = False, live_port: int = 8765
+) -> EnvRecorder | _NoRecorder:
+  """An ``EnvRecorder`` writing under ``root`` (and a live view on ``live_port`` with ``live``), or one that does
+  nothing when ``root`` is None and ``live`` is off (with ``live`` alone the bags go to a temporary folder).
+  Call ``close()`` at the end of the run and ``abort()`` when it fails."""
   if root is None and not live:
     return _NoRecorder()
   if root is None:
-    import tempfile
-
-    root = Path(tempfile.mkdtemp(prefix="aslam_live_"))
-  return EnvRecorder(Path(root), env, name, envs=envs, live=live)
+    return _TempRecorder(env, name, envs, live_port)
+  return EnvRecorder(Path(root), env, name, envs=envs, live=live, live_port=live_port)

@@ -224,9 +224,10 @@ def test_noise_is_fresh_each_scan(sim):
 
 
 def test_lidar_config_validation(room, device):
-  for bad in (LidarConfig(n_beams=1), LidarConfig(min_range=2.0, max_range=1.0), LidarConfig(backend="optix")):
+  # numbers are refused when the configuration is made (issue 25: --env.sim.lidar.fov nan, max-range inf), the backend by the sim
+  for bad in ({"n_beams": 1}, {"min_range": 2.0, "max_range": 1.0}, {"fov": math.nan}, {"fov": 100.0}, {"max_range": math.inf}, {"backend": "optix"}):
     with pytest.raises(ValueError):
-      BatchSim(SimConfig(scene=str(room), num_envs=1, device=device, lidar=bad, spawn_candidates=8))
+      BatchSim(SimConfig(scene=str(room), num_envs=1, device=device, lidar=LidarConfig(**bad), spawn_candidates=8))
 
 
 @pytest.mark.slow

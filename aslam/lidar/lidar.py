@@ -66,6 +66,22 @@ class LidarConfig:
   mjwarp_bvh: bool = True
   """With backend 'mjwarp': use MJWarp's BVH render context."""
 
+  def __post_init__(self) -> None:
+    """Checks the numbers when the configuration is made (a flag such as ``--env.sim.lidar.fov nan``)."""
+    n = self.n_beams
+    if isinstance(n, bool) or not isinstance(n, int) or not 2 <= n <= 100_000:
+      raise ValueError(f"lidar n_beams must be an integer in 2..100,000, got {n!r}")
+    checks = (("fov", self.fov, 0.0, 2 * math.pi), ("min_range", self.min_range, 0.0, 1000.0), ("max_range", self.max_range, 0.0, 1000.0))
+    for name, v, lo, hi in checks:
+      if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and lo < v <= hi):
+        raise ValueError(f"lidar {name} must be a finite number in ({lo:g}, {hi:.6g}] ({'rad' if name == 'fov' else 'm'}), got {v!r}")
+    if not self.min_range < self.max_range:
+      raise ValueError(f"lidar ranges must satisfy min_range < max_range, got {self.min_range}, {self.max_range}")
+    for name in ("noise_sd", "resolution"):
+      v = getattr(self, name)
+      if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and 0.0 <= v <= 10.0):
+        raise ValueError(f"lidar {name} must be a finite number in [0, 10] m, got {v!r}")
+
 
 @wp.func
 def hash_seed(seed: wp.int32, world: wp.int32) -> wp.int32:

@@ -61,9 +61,10 @@ def procgen(
   import json
 
   from aslam.safety import atomic_write_text, check_writable, require, require_int
-  from aslam.scenes.procedural import heldout_specs, layouts_to_json, train_specs
+  from aslam.scenes.procedural import MAX_COUNT, heldout_specs, layouts_to_json, train_specs
 
   require_int("--count", count)
+  require(count <= MAX_COUNT, f"--count must be at most {MAX_COUNT:,} layouts (about 10 kB of JSON each), got {count:,}")
   require_int("--start", start, minimum=0)
   require(0.0 <= difficulty[0] <= difficulty[1] <= 1.0, f"--difficulty must be lo hi with 0 <= lo <= hi <= 1, got {difficulty}")
   check_writable(out, "--out", is_file=True)

@@ -56,6 +56,11 @@ __all__ = [
   "layout_counts",
 ]
 
+MAX_ARENA = 200.0
+"""Largest arena side (m) of a generated layout (the paper's scenes are about 10 m; default at most 30 m)."""
+MAX_COUNT = 10_000
+"""Most layouts one ``aslam procgen`` writes (about 10 kB of JSON each)."""
+
 TRAIN_SEEDS = range(0, 1_000_000_000)
 """Seeds of training layouts."""
 TEST_SEEDS = range(1_000_000_000, 1_000_001_000)
@@ -99,6 +104,22 @@ class ProceduralConfig:
   """Most triangles of each prototype in one layout."""
 
   def __post_init__(self) -> None:
+    for name in ("min_size", "max_size", "corridor", "wall_thickness", "border", "wall_height", "rough_probability"):
+      v = getattr(self, name)
+      if not all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in (v if isinstance(v, tuple) else (v,))):
+        raise ValueError(f"ProceduralConfig.{name} must be finite numbers, got {v}")
+    if max(self.max_size) > MAX_ARENA:
+      raise ValueError(
+        f"ProceduralConfig.max_size must be at most {MAX_ARENA:g} m per side (the generator's work grows with the area), got {self.max_size}"
+      )
+    if self.corridor[1] > 50 or self.wall_thickness[1] > 5 or self.wall_height > 100:
+      raise ValueError(
+        f"ProceduralConfig: corridor <= 50 m, wall_thickness <= 5 m, wall_height <= 100 m, got {self.corridor}, {self.wall_thickness}, {self.wall_height}"
+      )
+    if self.max_boxes > 100_000 or self.max_circles > 10_000 or self.max_tris > 10_000:
+      raise ValueError(
+        f"ProceduralConfig: max_boxes <= 100000, max_circles and max_tris <= 10000, got {self.max_boxes}, {self.max_circles}, {self.max_tris}"
+      )
     for name in ("corridor", "wall_thickness"):
       lo, hi = getattr(self, name)
       if not 0 < lo <= hi:

@@ -9,6 +9,7 @@ is written in place (the data pointers never change).
 
 from __future__ import annotations
 
+import math
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -31,6 +32,15 @@ from aslam.sim.spawn import spawn_candidates
 from aslam.warp_util import GraphRunner, default_device, default_num_envs, torch_device
 
 __all__ = ["SimConfig", "BatchSim", "SimOverflowError"]
+
+
+MAX_NUM_ENVS = 1 << 20
+"""Most worlds of one simulator (16384 is the largest measured; docs/benchmarks.md)."""
+
+
+def _finite_in(name: str, v, lo: float, hi: float) -> None:
+  if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and lo <= v <= hi):
+    raise ValueError(f"{name} must be a finite number in [{lo:g}, {hi:g}], got {v!r}")
 
 
 class SimOverflowError(RuntimeError):
@@ -95,6 +105,23 @@ class SimConfig:
   """Per-world domain randomization drawn at each reset (aslam.sim.randomize); all off by default."""
   limits: SceneLimits = field(default_factory=SceneLimits)
   """Size limits of an MJCF scene (geoms, mesh triangles, extent; docs/security.md)."""
+
+  def __post_init__(self) -> None:
+    """Checks every number when the configuration is made (a flag, a checkpoint's config): before any run folder exists."""
+    n = self.num_envs
+    if n is not None and (isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= MAX_NUM_ENVS):
+      raise ValueError(f"num_envs must be an integer in 1..{MAX_NUM_ENVS:,}, got {n!r}")
+    _finite_in("control_dt", self.control_dt, 1e-4, 10.0)
+    for name, lo, hi in (("substeps", 1, 1000), ("spawn_candidates", 1, 10_000_000), ("solver_iterations", 1, 10_000), ("ls_iterations", 1, 10_000)):
+      v = getattr(self, name)
+      if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
+        raise ValueError(f"{name} must be an integer in {lo}..{hi:,}, got {v!r}")
+    for name in ("wheel_radius", "wheel_separation", "max_wheel_speed"):
+      _finite_in(name, getattr(self, name), 1e-6, 1e4)
+    _finite_in("spawn_margin", self.spawn_margin, 0.0, 100.0)
+    for name in ("odom_noise", "imu_noise"):
+      for v in getattr(self, name):
+        _finite_in(name, v, 0.0, 1e3)
 
 
 class BatchSim(GraphRunner):

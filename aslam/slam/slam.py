@@ -25,6 +25,7 @@ Every array is allocated once; on CUDA the step is one captured graph.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, ClassVar
@@ -42,6 +43,10 @@ if TYPE_CHECKING:
   from aslam.sim import BatchSim
 
 __all__ = ["SlamConfig", "WarpSlam"]
+
+
+MAX_GRID_SIDE = 16384
+"""Largest SLAM grid side (cells): 16384 x 16384 float32 log-odds (1.6 km at 0.1 m) are 1 GB per env."""
 
 
 @dataclass(frozen=True)
@@ -132,6 +137,18 @@ class SlamConfig:
   LEGACY: ClassVar[dict[str, Any]] = {"match_covariance": "spread", "map_var_scale": 0.0}
   """Values for fields that a stored configuration lacks (``aslam.rl.config.from_dict``): a checkpoint
   written before a field existed was trained with this behaviour, not with the field's new default."""
+
+  def __post_init__(self) -> None:
+    """The grid's size and cell are checked when the configuration is made (``--env.warp-slam.grid-size 100000 100000``
+    would allocate 10^10 cells per env); the rest when the SLAM is built."""
+    g = self.grid_size
+    if len(g) != 2 or not all(not isinstance(v, bool) and isinstance(v, int) and 8 <= v <= MAX_GRID_SIDE for v in g):
+      raise ValueError(f"SLAM grid_size must be (rows, cols) of 8 to {MAX_GRID_SIDE} cells each, got {g}")
+    r = self.resolution
+    if isinstance(r, bool) or not isinstance(r, (int, float)) or not (math.isfinite(r) and 1e-3 <= r <= 10.0):
+      raise ValueError(f"SLAM resolution must be a cell size in [0.001, 10] m, got {r!r}")
+    if self.grid_origin is not None and not all(isinstance(v, (int, float)) and math.isfinite(v) and abs(v) <= 1e6 for v in self.grid_origin):
+      raise ValueError(f"SLAM grid_origin must be two finite numbers (m), got {self.grid_origin}")
 
 
 @wp.func

@@ -401,6 +401,13 @@ BAD_LAYOUTS = [
   (json.dumps(_scene(rough_walls={"bump_depth": "deep"})), "mymaze.rough_walls"),
   (json.dumps(_scene(spawn_regions=7)), "mymaze.spawn_regions"),
   (json.dumps({**GOOD_HEAD, "border_thickness": "thin", "m": {"rects": []}}), "border_thickness"),
+  # issue 25: numeric strings and booleans are no numbers (the schema's own docs)
+  (json.dumps(_scene(rects=[["1", 2, 3, 4]])), "mymaze.rects[0]: expected numbers"),
+  (json.dumps(_scene(rects=[[True, 2, 3, 4]])), "mymaze.rects[0]: expected numbers"),
+  (json.dumps(_scene(circles=[[1, 1, True]])), "mymaze.circles[0]: expected numbers"),
+  (json.dumps({**GOOD_HEAD, "wall_height": True, "m": {"rects": []}}), "wall_height: expected a number"),
+  (json.dumps({**GOOD_HEAD, "arena": ["4", 4], "m": {"rects": []}}), "arena: expected numbers"),
+  ("[" * 100_000 + "]" * 100_000, "nested too deeply"),
 ]
 
 
@@ -546,3 +553,16 @@ def test_maze2mjcf_cli_errors_are_one_line(tmp_path):
     lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and needle in lines[0] and "Traceback" not in res.stderr, res.stderr
     assert not (tmp_path / "o").exists()
+
+
+def test_a_layout_file_for_training_names_no_flag_that_train_lacks(tmp_path):
+  """Issue 25 (low): the limit error for --env.sim.layouts.file named --limits.max-obstacles, which train does not have."""
+  from aslam.sim.layouts import LayoutPoolConfig, bank_from_scene
+
+  layout = {**GOOD_HEAD, "crowded": {"rects": [[1.0, 1.0, 0.1, 0.1]] * 100_001}}
+  (tmp_path / "crowded.json").write_text(json.dumps(layout))
+  with pytest.raises(LayoutError) as e:
+    bank_from_scene("procedural", LayoutPoolConfig(file=str(tmp_path / "crowded.json")))
+  assert "max_obstacles" in str(e.value) and "--limits.max-obstacles" not in str(e.value).replace("maze2mjcf --limits.max-obstacles", ""), e.value
+  with pytest.raises(LayoutError, match="raise it with --limits.max-obstacles"):
+    load_layouts(tmp_path / "crowded.json")  # maze2mjcf's own option

@@ -113,23 +113,26 @@ def scene_file_name(name: str) -> str:
   return stem[:128] or "scene"
 
 
+def _is_number(v) -> bool:
+  """A JSON number: int or float, not a bool (``true``) and not a string (``"1"``), as the schema says."""
+  return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
 def _num_list(obj, n: int, what: str) -> tuple[float, ...]:
   if not isinstance(obj, (list, tuple)) or len(obj) != n:
     raise LayoutError(f"{what}: expected a list of {n} numbers, got {obj!r}")
-  try:
-    vals = tuple(float(v) for v in obj)
-  except (TypeError, ValueError) as e:
-    raise LayoutError(f"{what}: expected numbers, got {obj!r}") from e
+  if not all(_is_number(v) for v in obj):
+    raise LayoutError(f"{what}: expected numbers (not strings or true/false), got {obj!r}")
+  vals = tuple(float(v) for v in obj)
   if not all(math.isfinite(v) for v in vals):
     raise LayoutError(f"{what}: non-finite value in {obj!r}")
   return vals
 
 
 def _num(obj, what: str) -> float:
-  try:
-    val = float(obj)
-  except (TypeError, ValueError):
-    raise LayoutError(f"{what}: expected a number, got {obj!r}") from None
+  if not _is_number(obj):
+    raise LayoutError(f"{what}: expected a number (not a string or true/false), got {obj!r}")
+  val = float(obj)
   if not math.isfinite(val):
     raise LayoutError(f"{what}: non-finite value {obj!r}")
   return val
@@ -142,14 +145,21 @@ def _list_entry(scene: dict, key: str, name: str) -> list:
   return val
 
 
-def load_layouts(path: str | Path, limits: LayoutLimits = _LIMITS) -> dict[str, MazeLayout]:
+def load_layouts(path: str | Path, limits: LayoutLimits = _LIMITS, limits_flag: str | None = "--limits") -> dict[str, MazeLayout]:
   """Reads every scene of a layout file. Raises LayoutError naming the bad entry.
 
   Obstacles must lie inside the arena, spawn regions inside its border with positive area, and
   the scene within ``limits``; obstacles that overlap each other only warn (LayoutWarning), except
   in files written by ``aslam procgen`` (a top-level ``generator`` entry), whose wall pieces
-  overlap at their joints by construction.
+  overlap at their joints by construction. ``limits_flag``: the command's option prefix that
+  raises the limits (``maze2mjcf``: '--limits'); None where the command has none.
   """
+
+  def raise_hint(name: str) -> str:
+    if limits_flag is None:
+      return f"{name}, a fixed limit of this command; aslam maze2mjcf --limits.{name.replace('_', '-')} converts larger layouts"
+    return f"{name}; raise it with {limits_flag}.{name.replace('_', '-')}"
+
   path = Path(path)
   try:
     raw = json.loads(path.read_text())
@@ -157,6 +167,8 @@ def load_layouts(path: str | Path, limits: LayoutLimits = _LIMITS) -> dict[str, 
     raise LayoutError(f"layout file not found: {path}") from None
   except json.JSONDecodeError as e:
     raise LayoutError(f"{path}: not valid JSON ({e})") from None
+  except RecursionError:
+    raise LayoutError(f"{path}: not a layout file (nested too deeply)") from None
   if not isinstance(raw, dict):
     raise LayoutError(f"{path}: top level must be an object")
   arena0, border0, height0 = raw.get("arena"), raw.get("border_thickness"), raw.get("wall_height")
@@ -182,10 +194,10 @@ def load_layouts(path: str | Path, limits: LayoutLimits = _LIMITS) -> dict[str, 
     if min(arena) <= 2 * border or border < 0 or height <= 0:
       raise LayoutError(f"{where} arena {list(arena)}, border {border}, wall height {height} make no room")
     if max(arena) > limits.max_arena:
-      raise LayoutError(f"{where} arena {list(arena)} is larger than {limits.max_arena:g} m (max_arena; raise it with --limits.max-arena)")
+      raise LayoutError(f"{where} arena {list(arena)} is larger than {limits.max_arena:g} m ({raise_hint('max_arena')})")
     n_obs = sum(len(_list_entry(scene, k, name)) for k in ("rects", "tris", "circles"))
     if n_obs > limits.max_obstacles:
-      raise LayoutError(f"{name}: {n_obs} obstacles, more than {limits.max_obstacles} (max_obstacles; raise it with --limits.max-obstacles)")
+      raise LayoutError(f"{name}: {n_obs} obstacles, more than {limits.max_obstacles} ({raise_hint('max_obstacles')})")
     rects = [_num_list(r, 4, f"{name}.rects[{i}]") for i, r in enumerate(_list_entry(scene, "rects", name))]
     for i, r in enumerate(rects):
       if r[2] <= 0 or r[3] <= 0:
@@ -297,7 +309,7 @@ def _check_size(layout: MazeLayout, limits: LayoutLimits) -> None:
   if n > limits.max_geoms:
     raise LayoutError(
       f"{layout.name}: would have about {n:,} geoms (rough walls: one bump per bump_length of wall with bump_probability), "
-      f"more than {limits.max_geoms:,} (max_geoms): use a larger bump_length or raise --limits.max-geoms"
+      f"more than {limits.max_geoms:,} (max_geoms): use a larger bump_length or raise the limit (aslam maze2mjcf --limits.max-geoms)"
     )
 
 

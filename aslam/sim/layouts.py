@@ -413,7 +413,7 @@ def bank_from_scene(scene: str, cfg: LayoutPoolConfig) -> LayoutBank:
 
     from aslam.scenes.maze import load_layouts
 
-    layouts = list(load_layouts(cfg.file).values())
+    layouts = list(load_layouts(cfg.file, limits_flag=None).values())  # train / eval have no --limits.* options
     raw = json.loads(Path(cfg.file).read_text())
     diff = [float(raw[L.name].get("difficulty", 0.0)) if isinstance(raw.get(L.name), dict) else 0.0 for L in layouts]
     order = np.argsort(diff, kind="stable")

@@ -235,3 +235,34 @@ def test_train_help_lists_each_setting_once(capsys):
     assert nested not in out, nested
   cfg = resolve(train_config(scene="env2", num_envs=3, seed=7, device="cpu", variant="exploratory"))
   assert (cfg.env.sim.scene, cfg.env.sim.num_envs, cfg.env.sim.seed, cfg.env.variant) == ("env2", 3, 7, "exploratory")
+
+
+def test_resume_with_a_run_name_writes_into_the_named_folder(tmp_path: Path, monkeypatch):
+  """Issue 25 (low): ``--resume X --run-name B`` wrote into X's folder, not into B. The run folder is decided
+  before anything is built (``build`` is stopped here); without --run-name the run continues in X's folder."""
+  import aslam.rl.train as T
+  from aslam.rl.runner import find_checkpoint
+
+  data = load_checkpoint(find_checkpoint("env1_uncertainty"), require=())
+  root = tmp_path / "runs"
+  (root / "orig").mkdir(parents=True)
+  torch.save({**data, "critic_state_dict": {}, "optimizer_state_dict": {}, "iter": 5}, root / "orig" / "model_5.pt")
+  seen = []
+
+  class Stop(Exception):
+    pass
+
+  def fake_build(cfg, log_dir=None, progress=print):
+    seen.append(Path(log_dir))
+    raise Stop
+
+  monkeypatch.setattr(T, "build", fake_build)
+  cfg = train_config(resume=str(root / "orig" / "model_5.pt"), log_root=str(root), device="cpu", num_envs=4, slam="toy", run_name="branch")
+  for name, want in (("branch", root / "branch"), ("", root / "orig")):
+    with pytest.raises(Stop):
+      train(dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, run_name=name)))
+    assert seen[-1] == want
+  (root / "taken").mkdir()
+  (root / "taken" / "model_9.pt").write_bytes(b"x")
+  with pytest.raises(FileExistsError, match="taken"):
+    train(dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, run_name="taken")))

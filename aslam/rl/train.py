@@ -3,7 +3,8 @@
 Run folder ``<log_root>/<run_name>/``: tensorboard events, ``config.json`` (the resolved
 TrainConfig), ``model_<k>.pt`` after k iterations (every ``save_interval`` and at the end).
 ``--resume PATH|RUN_DIR|latest`` loads a checkpoint (weights, optimizer, iteration count) and
-continues in its folder. ``--bench K`` measures throughput instead of training.
+continues in its folder, or in ``<log_root>/<run_name>/`` when ``--run-name`` is given (a branch of
+the run; never inside the package). ``--bench K`` measures throughput instead of training.
 """
 
 from __future__ import annotations
@@ -79,7 +80,7 @@ def _write_json(path: Path, data: dict) -> None:
 
 def train(cfg: Annotated[TrainConfig, tyro.conf.arg(name="")]) -> Path | None:
   """Train an Active-SLAM policy (PPO + GRU, rsl-rl). Returns the run folder (None with --bench)."""
-  from aslam.safety import check_writable, clean_stale_tmp, require_int
+  from aslam.safety import UserError, check_writable, clean_stale_tmp, inside_package, require_int
 
   require_int("--bench", cfg.bench, minimum=0)
   ckpt = find_checkpoint(cfg.resume, cfg.run.log_root) if cfg.resume else None  # fails before anything is written
@@ -89,7 +90,11 @@ def train(cfg: Annotated[TrainConfig, tyro.conf.arg(name="")]) -> Path | None:
     return None
   if ckpt is not None:
     _check_compatible(ckpt, cfg)
-    run_dir = ckpt.parent
+    run_dir = Path(cfg.run.log_root) / cfg.run.run_name if cfg.run.run_name else ckpt.parent
+    if run_dir.resolve() != ckpt.parent.resolve() and run_dir.exists() and any(run_dir.glob("model_*.pt")):
+      raise FileExistsError(f"run folder {run_dir} already holds checkpoints: pick another --run-name, or resume {run_dir} itself")
+    if inside_package(run_dir):
+      raise UserError(f"--resume {ckpt}: a shipped policy's folder is no run folder; name one with --run-name")
   else:
     name = cfg.run.run_name or f"{datetime.datetime.now():%Y-%m-%d_%H-%M-%S}_{Path(cfg.scene).stem}_{cfg.variant}"
     run_dir = Path(cfg.run.log_root) / name

@@ -171,14 +171,17 @@ def test_the_open_file_limit_fails_before_the_run(tmp_path, monkeypatch, capsys)
 
 
 def test_an_existing_bag_refuses_the_evaluation_before_it_runs(tmp_path, capsys):
-  """A clash with an earlier recording is found before the first run, not after it."""
+  """A clash with an earlier recording (of the second scene) is found before the first run, not after it:
+  nothing is recorded for the first scene either."""
   from aslam.cli import main
 
-  (tmp_path / "bags" / "random_env2_run001").mkdir(parents=True)
+  (tmp_path / "bags" / "random_env3_run001").mkdir(parents=True)
+  args = ["eval", "--agent", "random", "--scenes", "env2,env3", "--runs", "2", "--steps", "2", "--device", "cpu", "--slam", "toy"]
   with pytest.raises(SystemExit) as e:
-    main(["eval", "--agent", "random", "--scenes", "env2", "--runs", "2", "--steps", "2", "--device", "cpu", "--record", str(tmp_path / "bags")])
+    main([*args, "--record", str(tmp_path / "bags"), "--out-root", str(tmp_path / "out")])
   err = capsys.readouterr().err
-  assert e.value.code == 2 and "random_env2_run001 exists already" in err and len(err.strip().splitlines()) == 1, err
+  assert e.value.code == 2 and "random_env3_run001 exists already" in err and len(err.strip().splitlines()) == 1, err
+  assert [p.name for p in (tmp_path / "bags").iterdir()] == ["random_env3_run001"], "env2 was evaluated and recorded first"
 
 
 @pytest.mark.slow
@@ -346,4 +349,4 @@ def test_play_and_eval_have_a_live_port_option(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
       main([*cmd, "--live-port", "70000", "--steps", "1"])
     err = capsys.readouterr().err
-    assert e.value.code == 2 and "--live-port" in err and len(err.strip().splitlines()) == 1, err
+    assert e.value.code == 2 and "--live-port must be a TCP port" in err and len(err.strip().splitlines()) == 1, err

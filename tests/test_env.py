@@ -183,16 +183,16 @@ def test_start_from_sim_reproduces_a_bare_sim_rollout():
 
 def test_one_world_pushing_a_wall_ends_as_a_collision_and_keeps_running():
   """Issue 25: one world (the evaluation's set-up: no auto-reset, contact ends the episode) driven into
-  env2's north wall, then pushed on past the sim's periodic overflow check (step 50): the run goes on,
-  the episode ended as a collision at the contact, no contact buffer overflowed."""
-  sim = BatchSim(SimConfig(scene="env2", num_envs=1, device="cpu", seed=0, spawn_candidates=64))
+  env2's north wall, then pushed on past the sim's periodic overflow checks: the run goes on, the
+  episode ended as a collision at the contact, no contact buffer overflowed."""
+  sim = BatchSim(SimConfig(scene="env2", num_envs=1, device="cpu", seed=0, spawn_candidates=64, overflow_check_every=10))
   env = ActiveSlamEnv(EnvConfig(sim=sim.cfg, slam="toy", auto_reset=False, collision_range=0.0, terminate_on_contact=True), sim=sim)
-  env.reset(torch.arange(1), torch.tensor([[-0.34, 4.45, math.pi / 2]]))
+  env.reset(torch.arange(1), torch.tensor([[-0.34, 4.6, math.pi / 2]]))
   ended = None
-  for k in range(60):
+  for k in range(25):  # past two periodic overflow checks (the old code raised at the first)
     _, rew, done, _ = env.step_command(torch.tensor([[0.4, 0.0]]))
     if ended is None and bool(done[0]):
       ended = k
       assert float(rew[0]) == -500.0 and bool(env.terminated[0])
-  assert ended is not None and ended < 15 and sim.max_contacts_seen >= 12
+  assert ended is not None and ended < 8 and sim.max_contacts_seen >= 12
   assert sim.check() is None and not sim.overflowed.any()

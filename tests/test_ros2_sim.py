@@ -20,12 +20,13 @@ def env2_sim():
   from aslam.ros2.sim_node import sim_config
   from aslam.sim import BatchSim
 
-  return BatchSim(dataclasses.replace(sim_config("env2", seed=0, device="cpu"), spawn_candidates=64))  # the spawn is given
+  # the spawn is given; the overflow check every 10 steps instead of 50 (the old code raised at the first)
+  return BatchSim(dataclasses.replace(sim_config("env2", seed=0, device="cpu"), spawn_candidates=64, overflow_check_every=10))
 
 
 def _drive_into_the_north_wall(sim, steps: int) -> dict:
   tr = MemoryTransport()
-  robot = SimRobot(SimRos2Config(transport="memory"), sim, tr, spawn=np.array([-0.34, 4.45, math.pi / 2]))
+  robot = SimRobot(SimRos2Config(transport="memory"), sim, tr, spawn=np.array([-0.34, 4.6, math.pi / 2]))
   cmd = tr.publisher("/cmd_vel", M.Twist, RELIABLE_QOS)
   for _ in range(steps):
     cmd.publish(M.Twist(linear=M.Vector3(x=0.4)))  # a ROS 2 user's first test: full speed ahead
@@ -35,11 +36,11 @@ def _drive_into_the_north_wall(sim, steps: int) -> dict:
 
 def test_cmd_vel_into_a_wall_keeps_the_simulator_running(env2_sim):
   """Issue 25: /cmd_vel at 0.4 m/s into env2's north wall made 12 contacts in a substep, more than the old
-  8 slots, and the periodic overflow check (step 50) killed the node. The robot now stays pressed
-  against the wall and every step is published."""
-  steps = env2_sim.cfg.overflow_check_every + 10
+  8 slots, and the periodic overflow check killed the node. The robot now stays pressed against the
+  wall and every step is published."""
+  steps = 25
   s = _drive_into_the_north_wall(env2_sim, steps)
-  assert s["steps"] == steps and s["contacts"] > 30
+  assert s["steps"] == steps and s["contacts"] > 15
   assert s["end"][1] + 0.038 < 4.74 + 0.03, "the front face stays at the wall (inner face y = 4.74)"
   assert env2_sim.check() is None and env2_sim.max_contacts_seen >= 12
 
@@ -48,7 +49,7 @@ def test_cmd_vel_into_a_wall_keeps_the_simulator_running(env2_sim):
 def test_cmd_vel_into_a_wall_for_300_steps(env2_sim):
   """The issue's case at its length: 300 steps of 0.4 m/s into the wall (six periodic checks)."""
   s = _drive_into_the_north_wall(env2_sim, 300)
-  assert s["steps"] == 300 and s["contacts"] > 250
+  assert s["steps"] == 300 and s["contacts"] > 280
   assert env2_sim.check() is None
 
 

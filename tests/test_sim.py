@@ -571,15 +571,15 @@ def test_one_robot_pushing_a_wall_keeps_running(scene, device):
   """Issue 25: one world driven into a wall at 0.4 m/s needed 12 contacts in a substep, more than the old
   8 per world, and the periodic check killed the run. The budget from the scene holds them: no overflow,
   the contact is flagged, the robot stays out of the wall."""
-  sim = BatchSim(SimConfig(scene=scene, num_envs=1, device=device, spawn_candidates=64))
+  sim = BatchSim(SimConfig(scene=scene, num_envs=1, device=device, spawn_candidates=64, overflow_check_every=10))
   assert sim.d.naconmax >= 12
-  sim.reset(poses=t32([[-0.34, 4.45, math.pi / 2]]))  # env2's north border: inner face at y = 4.74, front face 0.038 m ahead
+  sim.reset(poses=t32([[-0.34, 4.6, math.pi / 2]]))  # env2's north border: inner face at y = 4.74, front face 0.038 m ahead
   touched = 0
-  for _ in range(sim.cfg.overflow_check_every + 5):  # past the periodic check of step 50
+  for _ in range(25):  # past two periodic checks (the old code raised at the first)
     sim.step(0.4, 0.0)
     touched += int(sim.collided[0])
     assert float(sim.pose[0, 1]) + 0.038 < 4.74 + 0.03, "through the wall"
-  assert touched > 30 and sim.max_contacts_seen >= 12
+  assert touched > 15 and sim.max_contacts_seen >= 12
   assert sim.check() is None and not sim.overflowed.any()
 
 

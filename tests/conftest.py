@@ -18,3 +18,41 @@ wp.config.log_level = wp.LOG_WARNING
 def device() -> str:
   """The tests' device: always the CPU (the suite must pass on machines without a GPU)."""
   return "cpu"
+
+
+def random_checkpoint(path, variant: str = "uncertainty"):
+  """An aslam checkpoint of a random actor (no training) whose observation normalizer has
+  non-trivial statistics and whose actions are of order 1 (tanh exercised away from 0); variant
+  'map' makes a MapRNNModel with the default 8 x 32 x 32 map crops."""
+  import torch
+  from rsl_rl.utils import resolve_class
+  from tensordict import TensorDict
+
+  from aslam.env.config import map_obs_shape
+  from aslam.rl.config import resolve, rsl_rl_cfg, to_dict, train_config
+
+  torch.manual_seed(0)
+  cfg = resolve(train_config(device="cpu", num_envs=4, variant=variant, slam="warp" if variant == "map" else "toy"))
+  dim = 129 if variant == "exploratory" else 130
+  dims = {"policy": dim}
+  groups = {"policy": torch.zeros(1, dim)}
+  shape = map_obs_shape(cfg.env)
+  if shape is not None:
+    dims["map"] = list(shape)
+    groups["map"] = torch.zeros(1, *shape, dtype=torch.uint8)
+  tcfg = rsl_rl_cfg(cfg, privileged=False)
+  cls, kw = resolve_class(tcfg["actor"])
+  actor = cls(TensorDict(groups, batch_size=[1]), tcfg["obs_groups"], "actor", 2, **kw)
+  actor.train()
+  sample = torch.cat([torch.rand(512, dim - 2) * 9.9 + 0.1, torch.rand(512, 2)], dim=1)
+  actor.update_normalization(TensorDict({"policy": sample}, batch_size=[512]))
+  with torch.no_grad():
+    actor.mlp[-1].weight.mul_(20.0)
+  torch.save({"actor_state_dict": actor.state_dict(), "iter": 1, "infos": {"config": to_dict(cfg), "obs_dims": dims}}, path)
+  return path
+
+
+@pytest.fixture(scope="session")
+def make_checkpoint():
+  """``random_checkpoint(path, variant)``: a tiny aslam checkpoint of a random actor (see there)."""
+  return random_checkpoint

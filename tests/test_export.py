@@ -1,4 +1,6 @@
-"""`aslam export`: ONNX (onnxruntime) and TorchScript match the torch actor over a 50-step sequence."""
+"""`aslam export`: ONNX (onnxruntime) and TorchScript match the torch actor over a 50-step sequence
+(the paper variants) and over recurrent steps with the map input (the map variant); policy.json's map
+fields are checked when read back."""
 
 from __future__ import annotations
 
@@ -9,31 +11,11 @@ import numpy as np
 import onnxruntime as ort
 import pytest
 import torch
-from rsl_rl.utils import resolve_class
 from tensordict import TensorDict
 
 from aslam.env.config import action_to_command
 from aslam.rl.checkpoint import load_checkpoint
-from aslam.rl.config import resolve, rsl_rl_cfg, to_dict, train_config
-from aslam.rl.export import export, load_policy
-
-
-def _checkpoint(path: Path, variant: str = "uncertainty") -> Path:
-  """An aslam checkpoint of a random actor whose observation normalizer has non-trivial statistics."""
-  torch.manual_seed(0)
-  cfg = resolve(train_config(device="cpu", num_envs=4, variant=variant, slam="toy"))
-  dim = 130 if variant == "uncertainty" else 129
-  obs = TensorDict({"policy": torch.zeros(1, dim)}, batch_size=[1])
-  tcfg = rsl_rl_cfg(cfg, privileged=False)
-  cls, kw = resolve_class(tcfg["actor"])
-  actor = cls(obs, tcfg["obs_groups"], "actor", 2, **kw)
-  actor.train()
-  sample = torch.cat([torch.rand(512, dim - 2) * 9.9 + 0.1, torch.rand(512, 2)], dim=1)
-  actor.update_normalization(TensorDict({"policy": sample}, batch_size=[512]))
-  with torch.no_grad():
-    actor.mlp[-1].weight.mul_(20.0)  # actions of order 1, so tanh is exercised away from 0
-  torch.save({"actor_state_dict": actor.state_dict(), "iter": 1, "infos": {"config": to_dict(cfg), "obs_dims": {"policy": dim}}}, path)
-  return path
+from aslam.rl.export import ExportedActor, export, load_policy, map_obs_from_meta, read_policy_meta
 
 
 def _observations(steps: int, batch: int, dim: int) -> torch.Tensor:
@@ -44,8 +26,8 @@ def _observations(steps: int, batch: int, dim: int) -> torch.Tensor:
 
 
 @pytest.mark.parametrize("variant", ["uncertainty", "exploratory"])
-def test_onnx_and_torchscript_match_torch_over_50_steps(tmp_path: Path, variant: str):
-  ck = _checkpoint(tmp_path / "model_1.pt", variant)
+def test_onnx_and_torchscript_match_torch_over_50_steps(tmp_path: Path, variant: str, make_checkpoint):
+  ck = make_checkpoint(tmp_path / "model_1.pt", variant)
   files = export(ck, out_dir=tmp_path / "out")
   meta = json.loads(Path(files["meta"]).read_text())
   dim = meta["obs_dim"]
@@ -72,13 +54,108 @@ def test_onnx_and_torchscript_match_torch_over_50_steps(tmp_path: Path, variant:
       worst["onnx_h"] = max(worst["onnx_h"], float(np.abs(h_onnx - h_ref.numpy()).max()))
       worst["ts_cmd"] = max(worst["ts_cmd"], float((cmd_ts - cmd_ref).abs().max()))
   assert max(worst.values()) < 1e-5, worst
+  assert "map_obs" not in meta and "map" not in meta["inputs"] and read_policy_meta(files["meta"])["variant"] == variant
   # the mapping reached both ends of the command box and stayed inside it
   assert 0.0 < cmd[:, 0].min() and cmd[:, 0].max() < 0.4 and np.abs(cmd[:, 1]).max() < 1.0
   assert float(np.abs(act).max()) > 0.3
 
 
-def test_slim_policy_loads_like_the_checkpoint(tmp_path: Path):
-  ck = _checkpoint(tmp_path / "model_1.pt", "uncertainty")
+def _maps(steps: int, batch: int, shape) -> torch.Tensor:
+  """Random crops with structure: uniform bytes, plus runs of all-free / all-unknown cells."""
+  g = torch.Generator().manual_seed(2)
+  m = torch.randint(0, 256, (steps, batch, *shape), generator=g, dtype=torch.uint8)
+  m[:, :, :, :8] = 255
+  m[:, :, :, -4:] = 0
+  return m
+
+
+@pytest.fixture(scope="module")
+def map_export(tmp_path_factory, make_checkpoint):
+  root = tmp_path_factory.mktemp("map_export")
+  ck = make_checkpoint(root / "model_1.pt", "map")
+  return ck, export(ck, out_dir=root / "out")
+
+
+def test_map_policy_onnx_and_torchscript_match_the_map_model(map_export):
+  """The exported map actor (inputs obs, map uint8, h_in) computes what MapRNNModel computes through
+  rsl-rl's own recurrent inference, step after step."""
+  ck, files = map_export
+  meta = json.loads(Path(files["meta"]).read_text())
+  shape = tuple(meta["map_input"]["shape"])
+  assert meta["variant"] == "map" and meta["obs_layout"][-1] == "U" and shape == (8, 32, 32)
+  assert meta["inputs"] == {"obs": ["batch", 130], "map": ["batch", 8, 32, 32], "h_in": [1, "batch", 256]}
+  assert map_obs_from_meta(meta) == load_policy(ck)[1].env.map_obs  # the whole MapObsConfig, read back
+  actor, cfg, _ = load_policy(ck)
+  batch, steps = 3, 8
+  obs_seq, map_seq = _observations(steps, batch, 130), _maps(steps, batch, shape)
+  sess = ort.InferenceSession(files["onnx"], providers=["CPUExecutionProvider"])
+  assert [(i.name, i.type) for i in sess.get_inputs()] == [("obs", "tensor(float)"), ("map", "tensor(uint8)"), ("h_in", "tensor(float)")]
+  assert [o.name for o in sess.get_outputs()] == ["cmd", "actions", "h_out"]
+  ts = torch.jit.load(files["torchscript"])
+  h_onnx, h_ts = np.zeros((1, batch, 256), np.float32), torch.zeros(1, batch, 256)
+  actor.reset()
+  worst = {"onnx_cmd": 0.0, "onnx_act": 0.0, "onnx_h": 0.0, "ts_cmd": 0.0, "ts_h": 0.0}
+  acts = []
+  with torch.inference_mode():
+    for t in range(steps):
+      a_ref = actor(TensorDict({"policy": obs_seq[t], "map": map_seq[t]}, batch_size=[batch]))
+      cmd_ref, h_ref = action_to_command(a_ref, cfg.env.action), actor.get_hidden_state()
+      cmd, act, h_onnx = sess.run(None, {"obs": obs_seq[t].numpy(), "map": map_seq[t].numpy(), "h_in": h_onnx})
+      cmd_ts, _, h_ts = ts(obs_seq[t], map_seq[t], h_ts)
+      worst["onnx_cmd"] = max(worst["onnx_cmd"], float(np.abs(cmd - cmd_ref.numpy()).max()))
+      worst["onnx_act"] = max(worst["onnx_act"], float(np.abs(act - a_ref.numpy()).max()))
+      worst["onnx_h"] = max(worst["onnx_h"], float(np.abs(h_onnx - h_ref.numpy()).max()))
+      worst["ts_cmd"] = max(worst["ts_cmd"], float((cmd_ts - cmd_ref).abs().max()))
+      worst["ts_h"] = max(worst["ts_h"], float((h_ts - h_ref).abs().max()))
+      acts.append(act)
+  assert max(worst.values()) < 1e-5, worst
+  assert float(np.abs(acts[-1] - acts[0]).max()) > 1e-3, "the actions never changed over the sequence"
+  # the map input matters in the exported model too
+  other, _, _ = sess.run(None, {"obs": obs_seq[0].numpy(), "map": (255 - map_seq[0]).numpy(), "h_in": np.zeros((1, batch, 256), np.float32)})
+  first, _, _ = sess.run(None, {"obs": obs_seq[0].numpy(), "map": map_seq[0].numpy(), "h_in": np.zeros((1, batch, 256), np.float32)})
+  assert float(np.abs(other - first).max()) > 1e-4
+
+
+def test_a_map_actor_is_refused_by_the_paper_exporter(map_export):
+  actor, cfg, _ = load_policy(map_export[0])
+  with pytest.raises(ValueError, match="ExportedMapActor"):
+    ExportedActor(actor, cfg.env.action)
+
+
+@pytest.mark.parametrize(
+  "edit, match",
+  [
+    (lambda m: m["map_obs"].update(fine_cell=float("nan")), "fine_cell"),
+    (lambda m: m["map_obs"].update(coarse_cell=1e9), "coarse_cell"),
+    (lambda m: m["map_obs"].update(size=True), "size"),
+    (lambda m: m["map_obs"].update(size=10**12), "size"),
+    (lambda m: m["map_obs"].update(fine_supersample=2.5), "fine_supersample"),
+    (lambda m: m["map_obs"].update(free_threshold="0.3"), "free_threshold"),
+    (lambda m: m["map_obs"].update(visited=1), "visited"),
+    (lambda m: m["map_obs"].update(extra=1), "unknown"),
+    (lambda m: m["map_obs"].pop("occupied_threshold"), "lacks"),
+    (lambda m: m.update(map_obs=[1, 2]), "map_obs must be an object"),
+    (lambda m: m["map_obs"].update(size=16), "do not fit"),
+    (lambda m: m["inputs"].update(map=["batch", 8, 64, 64]), "inputs.map"),
+    (lambda m: m["map_input"].update(dtype="float32"), "uint8"),
+    (lambda m: m["map_input"]["slam"].update(resolution=float("inf")), "resolution"),
+    (lambda m: m["map_input"]["slam"].update(hit=-1e300), "hit"),
+    (lambda m: m.update(obs_dim=-1), "obs_dim"),
+    (lambda m: m["hidden"].update(size=1 << 40), "hidden.size"),
+  ],
+  ids=lambda x: x if isinstance(x, str) else "",
+)
+def test_untrusted_policy_json_map_fields_are_checked(map_export, tmp_path: Path, edit, match):
+  meta = json.loads(Path(map_export[1]["meta"]).read_text())
+  edit(meta)
+  bad = tmp_path / "policy.json"
+  bad.write_text(json.dumps(meta))  # NaN / Infinity as JSON writes them
+  with pytest.raises(ValueError, match=match):
+    read_policy_meta(bad)
+
+
+def test_slim_policy_loads_like_the_checkpoint(tmp_path: Path, make_checkpoint):
+  ck = make_checkpoint(tmp_path / "model_1.pt", "uncertainty")
   files = export(ck, out_dir=tmp_path / "out", onnx=False, torchscript=False)
   slim = Path(files["slim"])
   data = load_checkpoint(slim, require=())

@@ -11,12 +11,23 @@ inputs ``obs`` (B, obs_dim) float32 and ``h_in`` (layers, B, hidden); outputs ``
 (v m/s, w rad/s) ready for the robot, ``actions`` (B, 2) the raw actions and ``h_out``. Start
 an episode with h_in = 0 and feed h_out back. ``policy.json`` beside the files records the
 observation layout, sizes and the action mapping.
+
+A ``map`` variant policy (``ExportedMapActor``) has one more input between the two, ``map``
+(B, C, S, S) uint8: the egocentric crops exactly as ``aslam.env.map_obs.map_crops`` returns them
+(fractions as bytes, 255 = 1; the model divides by 255). The GRU input is then
+[normalize(obs), CNN(map / 255)], as in ``aslam.rl.models.MapRNNModel``. Its ``policy.json``
+holds the whole ``MapObsConfig`` (``map_obs``), the channel names and the SLAM's resolution and
+log-odds increments (``map_input``): what a robot needs to rebuild the crops from its own SLAM
+with ``map_crops``. ``read_policy_meta`` reads a ``policy.json`` back and checks those fields
+(they come from a file: finite, bounded, consistent with the ``map`` input's shape).
 """
 
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
+import math
 import warnings
 from pathlib import Path
 from typing import Any
@@ -27,11 +38,21 @@ from rsl_rl.utils import resolve_class
 from tensordict import TensorDict
 
 from aslam.env.config import ActionConfig
+from aslam.env.map_obs import MapObsConfig, map_channels, map_shape
 from aslam.rl.checkpoint import CheckpointError, load_checkpoint
 from aslam.rl.config import TrainConfig, from_dict, rsl_rl_cfg
 from aslam.rl.runner import find_checkpoint
 
-__all__ = ["ExportedActor", "load_policy", "export"]
+__all__ = [
+  "ExportedActor",
+  "ExportedMapActor",
+  "exported_actor",
+  "load_policy",
+  "export",
+  "read_policy_meta",
+  "map_obs_from_meta",
+  "map_channel_names",
+]
 
 
 MAX_LAYER_SIZE = 1 << 16
@@ -43,6 +64,8 @@ class ExportedActor(nn.Module):
 
   def __init__(self, actor: nn.Module, action: ActionConfig):
     super().__init__()
+    if getattr(actor, "obs_groups_2d", None) and type(self) is ExportedActor:
+      raise ValueError("this actor takes map observations (the map variant): export it with ExportedMapActor (or exported_actor)")
     rnn = actor.rnn.rnn
     if not isinstance(rnn, nn.GRU):
       raise NotImplementedError(f"export supports GRU actors, got {type(rnn).__name__}")
@@ -59,7 +82,10 @@ class ExportedActor(nn.Module):
 
   def forward(self, obs: torch.Tensor, h_in: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """(obs (B, D), h_in (L, B, H)) -> (cmd (B, 2), actions (B, 2), h_out (L, B, H))."""
-    x = self.obs_normalizer(obs)
+    return self._step(self.obs_normalizer(obs), h_in)
+
+  def _step(self, x: torch.Tensor, h_in: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """GRU step, MLP mean and action mapping of the GRU input x (B, K)."""
     y, h_out = self.rnn(x.unsqueeze(0), h_in)
     a = self.mean(self.mlp(y.squeeze(0)))
     s = torch.tanh(a) if self.use_tanh else torch.clamp(a, -1.0, 1.0)
@@ -69,6 +95,32 @@ class ExportedActor(nn.Module):
   def initial_state(self, batch: int = 1) -> torch.Tensor:
     """The zero GRU state of an episode start."""
     return torch.zeros(self.num_layers, batch, self.hidden_size)
+
+
+class ExportedMapActor(ExportedActor):
+  """``ExportedActor`` of the map variant's ``MapRNNModel``: one more input, the ``map`` crops
+  (B, C, S, S) uint8 (``map_crops``' bytes, 255 = 1), encoded by the actor's CNN and concatenated
+  after the normalized ``obs`` as the GRU input (see the module docstring)."""
+
+  def __init__(self, actor: nn.Module, action: ActionConfig):
+    super().__init__(actor, action)
+    groups_2d, groups_1d = list(getattr(actor, "obs_groups_2d", [])), list(actor.obs_groups)
+    if groups_2d != ["map"] or groups_1d != ["policy"]:
+      raise NotImplementedError(f"export supports actors of the 'policy' and 'map' groups, got 1D {groups_1d} and 2D {groups_2d}")
+    # the CNN's layers as a plain Sequential (rsl-rl's CNN adds properties TorchScript need not see)
+    self.cnn = nn.Sequential(*[copy.deepcopy(m) for m in actor.cnns["map"]]).cpu()
+    h, w = actor.obs_dims_2d[0]
+    self.map_shape = (int(actor.obs_channels_2d[0]), int(h), int(w))
+
+  def forward(self, obs: torch.Tensor, crops: torch.Tensor, h_in: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(obs (B, D) float32, crops (B, C, S, S) uint8, h_in (L, B, H)) -> (cmd (B, 2), actions (B, 2), h_out (L, B, H))."""
+    z = self.cnn(crops.to(torch.float32) * (1.0 / 255.0))
+    return self._step(torch.cat([self.obs_normalizer(obs), z], dim=-1), h_in)
+
+
+def exported_actor(actor: nn.Module, action: ActionConfig) -> ExportedActor:
+  """The exported module of an actor: ``ExportedMapActor`` for a map-variant actor, else ``ExportedActor``."""
+  return ExportedMapActor(actor, action) if getattr(actor, "obs_groups_2d", None) else ExportedActor(actor, action)
 
 
 def _obs_shape(d) -> tuple[int, ...]:
@@ -128,6 +180,133 @@ def load_policy(checkpoint: str | Path, device: str | torch.device = "cpu") -> t
   return actor, cfg, infos
 
 
+MAP_CHANNEL_NAMES = ("free", "occupied", "unknown", "visited")
+"""The channels of one crop scale, in order (``visited`` only with ``MapObsConfig.visited``)."""
+
+MAX_POLICY_JSON_BYTES = 1 << 20
+"""Largest ``policy.json`` that ``read_policy_meta`` reads."""
+
+_MAP_BOUNDS: dict[str, tuple[float, float]] = {
+  "size": (4, 256),
+  "fine_cell": (0.0, 100.0),
+  "coarse_cell": (0.0, 100.0),
+  "fine_supersample": (1, 16),
+  "coarse_supersample": (1, 16),
+  "free_threshold": (0.0, 100.0),
+  "occupied_threshold": (0.0, 100.0),
+}
+"""Accepted ranges of the ``map_obs`` fields read from a ``policy.json``: integers inclusive, reals
+in (low, high] (cells in metres, thresholds in log-odds)."""
+
+_SLAM_BOUNDS = {"resolution": (0.0, 10.0), "hit": (-1000.0, 1000.0), "miss": (-1000.0, 1000.0), "clamp": (0.0, 1000.0)}
+"""Accepted ranges of ``map_input.slam``: reals in (low, high]."""
+
+
+def map_channel_names(cfg: MapObsConfig) -> list[str]:
+  """The ``map`` input's channel names: ``fine/free``, ..., then ``coarse/...``."""
+  names = MAP_CHANNEL_NAMES[: map_channels(cfg)]
+  return [f"{scale}/{n}" for scale in ("fine", "coarse") for n in names]
+
+
+def _map_meta(m: MapObsConfig, slam: Any, shape: tuple[int, ...]) -> dict[str, Any]:
+  """The ``policy.json`` entries of a map policy: how to rebuild its ``map`` input on a robot."""
+  return {
+    "map_obs": dataclasses.asdict(m),
+    "map_input": {
+      "dtype": "uint8",
+      "scale": 255,
+      "shape": list(shape),
+      "channels": map_channel_names(m),
+      "builder": "aslam.env.map_obs.map_crops(logodds, grid_origin, resolution, est_pose, MapObsConfig(**map_obs), visited)",
+      "slam": {"resolution": float(slam.resolution), "hit": float(slam.hit), "miss": float(slam.miss), "clamp": float(slam.clamp)},
+    },
+  }
+
+
+def _real(where: str, name: str, v: Any, low: float, high: float) -> float:
+  if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not low < v <= high:
+    raise ValueError(f"{where}: {name} must be a finite number in ({low:g}, {high:g}], got {v!r}")
+  return float(v)
+
+
+def map_obs_from_meta(meta: Any, where: str = "policy.json") -> MapObsConfig:
+  """The ``MapObsConfig`` of an exported map policy's ``policy.json`` (parsed), every field checked
+  (``meta`` comes from a file): all of MapObsConfig's fields and no others, of their types, finite and
+  inside ``_MAP_BOUNDS``; ``map_input`` (uint8, scale 255, the channel names and the SLAM's
+  resolution and log-odds increments) and the ``map`` input's shape consistent with them.
+  ValueError naming ``where`` and the field otherwise."""
+  if not isinstance(meta, dict):
+    raise ValueError(f"{where}: not an aslam export policy.json (a JSON object expected)")
+  m = meta.get("map_obs")
+  if not isinstance(m, dict):
+    raise ValueError(f"{where}: map_obs must be an object of MapObsConfig's fields (is this a map-variant export?)")
+  fields = [f.name for f in dataclasses.fields(MapObsConfig)]
+  unknown, missing = sorted(set(m) - set(fields)), [f for f in fields if f not in m]
+  if unknown or missing:
+    raise ValueError(f"{where}: map_obs has unknown fields {unknown} / lacks {missing}")
+  kwargs: dict[str, Any] = {}
+  for name in fields:
+    v = m[name]
+    if name == "visited":
+      if not isinstance(v, bool):
+        raise ValueError(f"{where}: map_obs.visited must be true or false, got {v!r}")
+      kwargs[name] = v
+    elif name in ("size", "fine_supersample", "coarse_supersample"):
+      low, high = _MAP_BOUNDS[name]
+      if isinstance(v, bool) or not isinstance(v, int) or not low <= v <= high:
+        raise ValueError(f"{where}: map_obs.{name} must be an integer in [{low}, {high}], got {v!r}")
+      kwargs[name] = v
+    else:
+      kwargs[name] = _real(where, f"map_obs.{name}", v, *_MAP_BOUNDS[name])
+  cfg = MapObsConfig(**kwargs)
+  shape = list(map_shape(cfg))
+  mi = meta.get("map_input")
+  if not isinstance(mi, dict):
+    raise ValueError(f"{where}: map_input must be an object (dtype, scale, shape, channels, slam)")
+  if mi.get("dtype") != "uint8" or mi.get("scale") != 255 or isinstance(mi.get("scale"), bool):
+    raise ValueError(f"{where}: map_input must be dtype 'uint8' with scale 255, got {mi.get('dtype')!r} and {mi.get('scale')!r}")
+  if mi.get("shape") != shape or mi.get("channels") != map_channel_names(cfg):
+    raise ValueError(f"{where}: map_input.shape / channels {mi.get('shape')!r} / {mi.get('channels')!r} do not fit map_obs ({shape})")
+  slam = mi.get("slam")
+  if not isinstance(slam, dict) or set(slam) != set(_SLAM_BOUNDS):
+    raise ValueError(f"{where}: map_input.slam must hold exactly {sorted(_SLAM_BOUNDS)}")
+  for k, (low, high) in _SLAM_BOUNDS.items():
+    _real(where, f"map_input.slam.{k}", slam[k], low, high)
+  inputs = meta.get("inputs")
+  if not isinstance(inputs, dict) or inputs.get("map") != ["batch", *shape]:
+    got = inputs.get("map") if isinstance(inputs, dict) else None
+    raise ValueError(f"{where}: inputs.map must be {['batch', *shape]} for this map_obs, got {got!r}")
+  return cfg
+
+
+def read_policy_meta(path: str | Path) -> dict[str, Any]:
+  """An ``aslam export`` ``policy.json``, parsed and checked: its sizes (``obs_dim``, ``hidden``)
+  integers in [1, MAX_LAYER_SIZE], and for a map policy (a ``map`` input or variant 'map') its map
+  fields (``map_obs_from_meta``). ValueError (one line naming the file) otherwise."""
+  path = Path(path)
+  if path.stat().st_size > MAX_POLICY_JSON_BYTES:
+    raise ValueError(f"{path}: {path.stat().st_size} bytes, larger than any policy.json (at most {MAX_POLICY_JSON_BYTES})")
+  try:
+    meta = json.loads(path.read_text())
+  except (UnicodeDecodeError, json.JSONDecodeError) as e:
+    raise ValueError(f"{path}: not JSON ({type(e).__name__}: {e})") from None
+  if not isinstance(meta, dict):
+    raise ValueError(f"{path}: not an aslam export policy.json (a JSON object expected)")
+  hidden = meta.get("hidden")
+  sizes = {"obs_dim": meta.get("obs_dim")}
+  if isinstance(hidden, dict):
+    sizes.update({"hidden.layers": hidden.get("layers"), "hidden.size": hidden.get("size")})
+  else:
+    sizes["hidden"] = hidden
+  for k, v in sizes.items():
+    if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= MAX_LAYER_SIZE:
+      raise ValueError(f"{path}: {k} must be an integer in [1, {MAX_LAYER_SIZE}], got {v!r}")
+  inputs = meta.get("inputs")
+  if meta.get("variant") == "map" or (isinstance(inputs, dict) and "map" in inputs):
+    map_obs_from_meta(meta, str(path))
+  return meta
+
+
 def export(
   checkpoint: Path,
   out_dir: Path | None = None,
@@ -137,6 +316,10 @@ def export(
   opset: int = 17,
 ) -> dict[str, str]:
   """Export a checkpoint's actor (normalizer, GRU, MLP, action mapping) to ONNX and TorchScript.
+
+  Inputs ``obs`` and ``h_in``; a map-variant actor also takes ``map`` (B, C, S, S) uint8 between them
+  (its CNN encoder is inside; ``policy.json`` records the ``MapObsConfig`` that rebuilds it with
+  ``map_crops``). Outputs ``cmd``, ``actions``, ``h_out`` (see the module docstring).
 
   Args:
     checkpoint: a model_<it>.pt, a run folder (its newest checkpoint) or 'latest'.
@@ -161,11 +344,17 @@ def export(
   out = Path(out_dir) if out_dir is not None else output_beside(path, "exported", Path("results") / "export" / path.stem)
   check_writable(out, "--out-dir")
   actor, cfg, infos = load_policy(path)
-  model = ExportedActor(actor, cfg.env.action).eval()
+  model = exported_actor(actor, cfg.env.action).eval()
+  is_map = isinstance(model, ExportedMapActor)
   out.mkdir(parents=True, exist_ok=True)
   clean_stale_tmp(out, ".policy")  # left by an export killed with SIGKILL
   written: dict[str, str] = {}
   obs, h = torch.zeros(1, model.obs_dim), model.initial_state(1)
+  args, names = (obs, h), ["obs", "h_in"]
+  axes = {"obs": {0: "batch"}, "h_in": {1: "batch"}, "cmd": {0: "batch"}, "actions": {0: "batch"}, "h_out": {1: "batch"}}
+  if is_map:
+    args, names = (obs, torch.zeros(1, *model.map_shape, dtype=torch.uint8), h), ["obs", "map", "h_in"]
+    axes["map"] = {0: "batch"}
   with staged_files(out) as stage:
     if onnx:
       tmp = stage("policy.onnx")
@@ -174,11 +363,11 @@ def export(
         warnings.simplefilter("ignore")
         torch.onnx.export(
           model,
-          (obs, h),
+          args,
           str(tmp),
-          input_names=["obs", "h_in"],
+          input_names=names,
           output_names=["cmd", "actions", "h_out"],
-          dynamic_axes={"obs": {0: "batch"}, "h_in": {1: "batch"}, "cmd": {0: "batch"}, "actions": {0: "batch"}, "h_out": {1: "batch"}},
+          dynamic_axes=axes,
           opset_version=opset,
           dynamo=False,
         )
@@ -193,19 +382,24 @@ def export(
       )
       written["slim"] = str(out / "policy.pt")
     n_beams = cfg.env.sim.lidar.n_beams
-    layout = [f"range_{i}" for i in range(n_beams)] + ["yaw"] + (["U"] if cfg.env.variant == "uncertainty" else [])
+    layout = [f"range_{i}" for i in range(n_beams)] + ["yaw"] + (["U"] if cfg.env.use_uncertainty else [])
+    inputs: dict[str, Any] = {"obs": ["batch", model.obs_dim], "h_in": [model.num_layers, "batch", model.hidden_size]}
+    if is_map:
+      inputs = {"obs": inputs["obs"], "map": ["batch", *model.map_shape], "h_in": inputs["h_in"]}
     meta = {
       "checkpoint": str(path),
       "variant": cfg.env.variant,
       "obs_dim": model.obs_dim,
       "obs_layout": layout,
       "hidden": {"layers": model.num_layers, "size": model.hidden_size},
-      "inputs": {"obs": ["batch", model.obs_dim], "h_in": [model.num_layers, "batch", model.hidden_size]},
+      "inputs": inputs,
       "outputs": {"cmd": ["batch", 2], "actions": ["batch", 2], "h_out": [model.num_layers, "batch", model.hidden_size]},
       "action_mapping": {"mode": cfg.env.action.mode, "v_max": cfg.env.action.v_max, "w_max": cfg.env.action.w_max},
       "lidar": {"n_beams": n_beams, "fov": cfg.env.sim.lidar.fov, "min_range": cfg.env.sim.lidar.min_range, "max_range": cfg.env.sim.lidar.max_range},
       "uncertainty": infos["config"]["env"]["uncertainty"],
     }
+    if is_map:
+      meta.update(_map_meta(cfg.env.map_obs, cfg.env.warp_slam, model.map_shape))
     stage("policy.json").write_text(json.dumps(meta, indent=2))
     written["meta"] = str(out / "policy.json")
   for k, v in written.items():

@@ -13,6 +13,7 @@ starts the episodes of all worlds.
   log-odds map and pose estimate (never the ground truth). See ``FrontierAgent``.
 - ``PolicyAgent``: an ``aslam train`` checkpoint, loaded with ``aslam.rl.export.load_policy``;
   the deterministic (mean) action unless ``stochastic``.
+- ``MixedAgent``: several of these side by side in one env, each driving its own block of worlds.
 """
 
 from __future__ import annotations
@@ -43,6 +44,7 @@ __all__ = [
   "wander",
   "FrontierAgent",
   "PolicyAgent",
+  "MixedAgent",
   "make_agent",
   "drive",
   "wavefront",
@@ -655,6 +657,42 @@ class FrontierAgent:
     blocked = front < cfg.stop_distance
     w = torch.where(blocked & (w.abs() < 0.3 * cfg.w_max), cfg.w_max * torch.where(alpha >= 0, 1.0, -1.0), w)
     return torch.stack([v.clamp(0.0, cfg.v_max), w.clamp(-cfg.w_max, cfg.w_max)], dim=-1)
+
+
+class MixedAgent:
+  """Several agents side by side in one env: ``agents[j]`` drives worlds ``j * block .. (j + 1) * block - 1``.
+
+  Every agent acts on all worlds (they are batched; its commands for the other blocks are dropped).
+  Recurrent and planner states are per world, so a world is driven by its agent alone, with one
+  caveat shared with any batched run: a decision an agent makes for all worlds at once (the frontier
+  explorer replans every world when any world reaches or gives up its goal) may come at other
+  moments than in an env of its own block. On the CPU one env of k blocks costs little more than one of a block
+  (the simulator's time is mostly per launch, not per world), so ``aslam demo`` runs its agents this
+  way. The env is built from ``env_config`` (the agents' shared environment: e.g. the map variant's,
+  whose 'policy' group is the uncertainty variant's observation)."""
+
+  def __init__(self, agents: list, block: int, env_config: EnvConfig):
+    if not agents or block < 1:
+      raise ValueError("MixedAgent needs at least one agent and block >= 1")
+    self.agents, self.block, self.env_config = list(agents), int(block), env_config
+    self.name = "+".join(a.name for a in self.agents)
+
+  def base_env_config(self) -> EnvConfig:
+    return self.env_config
+
+  def worlds(self, j: int) -> range:
+    """The worlds agent j drives."""
+    return range(j * self.block, (j + 1) * self.block)
+
+  def reset(self, env) -> None:
+    if env.num_envs != self.block * len(self.agents):
+      raise ValueError(f"MixedAgent: {len(self.agents)} agents x {self.block} worlds need {self.block * len(self.agents)} envs, got {env.num_envs}")
+    for a in self.agents:
+      a.reset(env)
+
+  def act(self, env) -> torch.Tensor:
+    cmds = [a.act(env).to(env.device, torch.float32) for a in self.agents]
+    return torch.cat([c[j * self.block : (j + 1) * self.block] for j, c in enumerate(cmds)], dim=0)
 
 
 def make_agent(spec: str, device: str | torch.device = "cpu", seed: int = 0, frontier: FrontierConfig = FrontierConfig(), stochastic: bool = False):

@@ -304,6 +304,30 @@ def test_policy_agent_from_a_checkpoint(tmp_path):
   assert res.gt.shape == (26, 1, 3) and np.isfinite(res.u_mean[0])
 
 
+def test_blocks_share_starts_and_select_runs_takes_a_block_apart():
+  """evaluate_scene(blocks=2): world i of both blocks starts where a one-block evaluation's world i
+  does; on_step sees every step; select_runs gives one block as its own result, with its own map."""
+  from aslam.agents import WanderAgent
+  from aslam.eval.run import select_runs
+
+  calls = []
+  opts = EvalOptions(runs=2, steps=6, seed=3, device="cpu", curve_every=3)
+  res = evaluate_scene(
+    WanderAgent(), "env2", opts, log=lambda s: None, blocks=2, on_step=lambda t, env, a: calls.append((t, env.num_envs)), keep_maps=True
+  )
+  assert res.runs == 4 and calls == [(t, 4) for t in range(1, 7)]
+  np.testing.assert_array_equal(res.starts[:2], res.starts[2:])
+  assert len({tuple(s) for s in res.starts[:2]}) == 2
+  assert res.maps is not None and res.maps.shape[0] == 4
+  b = select_runs(res, [2, 3], agent="second")
+  assert b.agent == "second" and b.runs == 2 and b.gt.shape == (7, 2, 3) and b.curve.shape == (3, 2)
+  np.testing.assert_array_equal(b.starts, res.starts[2:])
+  np.testing.assert_array_equal(b.best_map, res.maps[2 + b.best_run])
+  np.testing.assert_array_equal(b.explored_pct, res.explored_pct[2:])
+  with pytest.raises(ValueError, match="outside"):
+    select_runs(res, [4])
+
+
 # --- CLI and figures ---------------------------------------------------------------------------------
 
 

@@ -19,6 +19,7 @@ import math
 import re
 import subprocess
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -39,7 +40,7 @@ from aslam.sim.randomize import RandomizationConfig
 from aslam.slam import MapBackend
 from aslam.uncertainty import UncertaintyConfig, u_fixed
 
-__all__ = ["EvalOptions", "SceneResult", "eval_env_config", "evaluate_scene", "eval", "METRICS"]
+__all__ = ["EvalOptions", "SceneResult", "eval_env_config", "evaluate_scene", "select_runs", "eval", "METRICS"]
 
 METRICS: dict[str, tuple[str, str, str]] = {
   "cells": ("unique visited cells (0.10 m, ground truth)", "max", "{:.0f}"),
@@ -144,6 +145,8 @@ class SceneResult:
   wall_s: float
   device: str
   raster_free_m2: float
+  maps: np.ndarray | None = None
+  """(N, H, W) every run's final SLAM log-odds map (``evaluate_scene(keep_maps=True)``), else None."""
 
   @property
   def runs(self) -> int:
@@ -204,10 +207,27 @@ def spawn_starts(env: ActiveSlamEnv, runs: int, seed: int) -> np.ndarray:
   return pool[idx].astype(np.float64)
 
 
-def evaluate_scene(agent, scene: str, opts: EvalOptions, starts: np.ndarray | None = None, log=print) -> SceneResult:
-  """Runs ``opts.runs`` episodes of ``agent`` in ``scene`` in parallel; ``starts`` (runs, 3) fixes the spawn poses."""
+def evaluate_scene(
+  agent,
+  scene: str,
+  opts: EvalOptions,
+  starts: np.ndarray | None = None,
+  log=print,
+  blocks: int = 1,
+  on_step: Callable[[int, ActiveSlamEnv, torch.Tensor], None] | None = None,
+  keep_maps: bool = False,
+) -> SceneResult:
+  """Runs ``opts.runs`` episodes of ``agent`` in ``scene`` in parallel; ``starts`` (all worlds, 3) fixes the spawn poses.
+
+  ``blocks`` > 1: the env holds that many blocks of ``opts.runs`` worlds (procedural scenes: of one
+  world per layout), world i of every block starting where world i of the first does (its starts
+  are those of a one-block evaluation): several agents side by side in one env (``aslam.agents.MixedAgent``;
+  ``select_runs`` takes a block's runs apart). ``on_step(t, env, active)`` is called after every
+  step, once the step's records are taken. ``keep_maps``: keep every run's final SLAM map (``SceneResult.maps``).
+  """
   from aslam.warp_util import default_device
 
+  require_int("blocks", blocks)
   device = opts.device or default_device()
   procedural = is_procedural(scene)
   if procedural:  # one run per layout, world i = layout i, each measured against its own raster
@@ -217,16 +237,19 @@ def evaluate_scene(agent, scene: str, opts: EvalOptions, starts: np.ndarray | No
     layouts = bank_from_scene(scene, LayoutPoolConfig()).layouts
     raster = procedural_rasters(layouts, opts.raster)
     opts = dataclasses.replace(opts, runs=len(layouts))
+    if blocks > 1:
+      raster = dataclasses.replace(raster, free=np.tile(raster.free, (blocks, 1, 1)), names=raster.names * blocks)
   else:
     raster = scene_raster(scene, opts.raster)
-  cfg = eval_env_config(agent.base_env_config(), scene, raster, opts, device)
+  base = opts.runs if opts.runs is not None else default_runs(device)
+  cfg = eval_env_config(agent.base_env_config(), scene, raster, dataclasses.replace(opts, runs=base * blocks), device)
   env = ActiveSlamEnv(cfg)
   sim, dev, n, steps = env.sim, env.device, env.num_envs, opts.steps
   if procedural:
-    pstarts = procedural_starts(env, opts.seed)
-    starts = pstarts if starts is None else starts
+    pstarts = procedural_starts(env, opts.seed)  # world i: layout i % L (so every block shows the L layouts in order)
+    starts = np.tile(pstarts[:base], (blocks, 1)) if starts is None else starts
   elif starts is None:
-    starts = spawn_starts(env, n, opts.seed)
+    starts = np.tile(spawn_starts(env, base, opts.seed), (blocks, 1))
   env.reset(poses=torch.as_tensor(starts, dtype=torch.float32, device=dev))
   free_t = torch.as_tensor(raster.free, device=dev)
   geo = sim.lidar_geometry
@@ -263,6 +286,8 @@ def evaluate_scene(agent, scene: str, opts: EvalOptions, starts: np.ndarray | No
       log(
         f"  {agent.name} {Path(str(scene)).stem}: step {t}/{steps}, {running}/{n} running, explored {ex:.1f}% (mean), {(time.perf_counter() - t0) / t * 1e3:.0f} ms/step"
       )
+    if on_step is not None:
+      on_step(t, env, active)
 
   last = drive(env, agent, steps, record)
   for p in rec.close():
@@ -293,18 +318,14 @@ def evaluate_scene(agent, scene: str, opts: EvalOptions, starts: np.ndarray | No
   cells = np.array([visited_cells(gt_np[: length[i] + 1, i, :2], 0.1) for i in range(n)])
   ate = np.array([ate_rmse(gt_np[1 : length[i] + 1, i], est_np[1 : length[i] + 1, i]) if length[i] else np.nan for i in range(n)])
   u_mean = np.array([u_np[1 : length[i] + 1, i].mean() if length[i] else np.nan for i in range(n)])
-  full = np.nonzero(length == steps)[0]
-  cols = full if len(full) else np.array([int(length.argmax())])
-  t_end = steps if len(full) else int(length.max())
-  e_c, u_c = err[1 : t_end + 1][:, cols], u_np[1 : t_end + 1][:, cols]
-  lag, r = -1, float("nan")
-  if t_end > opts.max_lag + 2 and e_c.std() > 1e-12 and u_c.std() > 1e-12:
-    lag, r = lagged_correlation(e_c, u_c, max_lag=opts.max_lag)
-  order = np.lexsort((cells, explored))
-  best = int(order[-1])
+  lag, r, corr_runs = _correlation(err, u_np, length, steps, opts.max_lag)
+  best = _best_run(explored, cells)
+  maps = None
   if isinstance(env.slam, MapBackend):
     best_map = env.slam.logodds[best].cpu().numpy().copy()
     extent = env.slam.grid_extent
+    if keep_maps:
+      maps = env.slam.logodds.cpu().numpy().copy()
   else:
     best_map, extent = np.zeros((0, 0), np.float32), raster.extent
   return SceneResult(
@@ -329,12 +350,72 @@ def evaluate_scene(agent, scene: str, opts: EvalOptions, starts: np.ndarray | No
     map_extent=tuple(float(v) for v in extent),
     lag=int(lag),
     pearson=float(r),
-    corr_runs=int(len(cols)),
+    corr_runs=corr_runs,
     max_lag=opts.max_lag,
     steps=steps,
     wall_s=wall,
     device=str(dev),
     raster_free_m2=raster.free_area,
+    maps=maps,
+  )
+
+
+def _correlation(err: np.ndarray, u: np.ndarray, length: np.ndarray, steps: int, max_lag: int) -> tuple[int, float, int]:
+  """(lag, Pearson r, runs pooled) of the SLAM error against U, pooled over the runs that lasted all
+  ``steps`` (else the longest one); (-1, nan, .) when too short or constant."""
+  full = np.nonzero(length == steps)[0]
+  cols = full if len(full) else np.array([int(length.argmax())])
+  t_end = steps if len(full) else int(length.max())
+  e_c, u_c = err[1 : t_end + 1][:, cols], u[1 : t_end + 1][:, cols]
+  lag, r = -1, float("nan")
+  if t_end > max_lag + 2 and e_c.std() > 1e-12 and u_c.std() > 1e-12:
+    lag, r = lagged_correlation(e_c, u_c, max_lag=max_lag)
+  return int(lag), float(r), int(len(cols))
+
+
+def _best_run(explored: np.ndarray, cells: np.ndarray) -> int:
+  """The run with the most explored area (ties: most cells)."""
+  return int(np.lexsort((cells, explored))[-1])
+
+
+def select_runs(r: SceneResult, idx, agent: str | None = None) -> SceneResult:
+  """The runs ``idx`` of ``r`` as a SceneResult of their own (e.g. one agent's block of a
+  ``MixedAgent`` evaluation): per-run values and curves taken, the best run and the correlation
+  recomputed over them. The best run's map comes from ``r.maps`` (``evaluate_scene(keep_maps=True)``);
+  without it, an empty map unless that run is ``r``'s best. ``wall_s`` stays the whole evaluation's."""
+  idx = np.asarray(idx, dtype=np.int64).reshape(-1)
+  if len(idx) == 0 or idx.min() < 0 or idx.max() >= r.runs:
+    raise ValueError(f"select_runs: run indices {idx.tolist()} outside the {r.runs} runs")
+  length, explored, cells = r.length[idx], r.explored_pct[idx], r.cells[idx]
+  err, u = r.err[:, idx], r.u[:, idx]
+  lag, pearson, corr_runs = _correlation(err, u, length, r.steps, r.max_lag)
+  best = _best_run(explored, cells)
+  if r.maps is not None:
+    best_map = r.maps[idx[best]]
+  else:
+    best_map = r.best_map if int(idx[best]) == r.best_run else np.zeros((0, 0), np.float32)
+  return dataclasses.replace(
+    r,
+    agent=r.agent if agent is None else agent,
+    starts=r.starts[idx],
+    length=length,
+    collided=r.collided[idx],
+    terminated=r.terminated[idx],
+    cells=cells,
+    explored_pct=explored,
+    ate_rmse=r.ate_rmse[idx],
+    u_mean=r.u_mean[idx],
+    curve=r.curve[:, idx],
+    gt=r.gt[:, idx],
+    est=r.est[:, idx],
+    err=err,
+    u=u,
+    best_run=best,
+    best_map=best_map,
+    lag=lag,
+    pearson=pearson,
+    corr_runs=corr_runs,
+    maps=None if r.maps is None else r.maps[idx],
   )
 
 

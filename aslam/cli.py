@@ -15,7 +15,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
   "demo": (
     "aslam.demo",
     "demo",
-    "The shipped policy beside the frontier explorer in env2 (unseen in training): SLAM maps, trajectories, explored % over time.",
+    "The shipped policies beside the frontier explorer in env2 (unseen in training): SLAM maps, trajectories, explored % over time; --gif: an animation.",
   ),
   "bench": ("aslam.bench", "bench", "Benchmarks that print tables (--what sim, slam, accuracy or all; training throughput: aslam train --bench)."),
   "maze2mjcf": ("aslam.scenes.cli", "maze2mjcf", "Maze layout JSON -> MJCF scenes."),

@@ -1,4 +1,5 @@
-"""``aslam demo``: the shipped policy beside the frontier explorer in env2, through the env's own data path."""
+"""``aslam demo``: the shipped policies beside the frontier explorer in env2, through the env's own data
+path; the three-agent layout with a map policy; ``--gif``, the animation of a held-out procedural layout."""
 
 from __future__ import annotations
 
@@ -7,15 +8,30 @@ import pytest
 import torch
 from PIL import Image
 
+import aslam.eval.figures as figures
 from aslam.agents import PolicyAgent
 from aslam.demo import demo
 from aslam.env.env import policy_observation
 
 
-def _busy_png(path) -> None:
+def _busy_png(path, min_width: int = 1200) -> None:
   img = np.asarray(Image.open(path).convert("L"), dtype=np.float32)
-  assert img.shape[0] > 400 and img.shape[1] > 1200, "two maps and the explored-% curve expected"
+  assert img.shape[0] > 400 and img.shape[1] > min_width, "the maps and the explored-% curve expected"
   assert img.std() > 20, "the figure looks empty"
+
+
+@pytest.fixture
+def plotted(monkeypatch):
+  """The SceneResults the demo plots (one per agent)."""
+  got: list = []
+  real = figures.plot_side_by_side
+
+  def spy(path, results, segments=None, title=""):
+    got[:] = results
+    return real(path, results, segments, title)
+
+  monkeypatch.setattr(figures, "plot_side_by_side", spy)
+  return got
 
 
 @pytest.mark.slow
@@ -40,22 +56,121 @@ def test_demo_policy_sees_the_envs_observation_and_writes_the_comparison(tmp_pat
       self.actor = actor
 
   monkeypatch.setattr(PolicyAgent, "act", spy)
-  png = demo(out=tmp_path, steps=12, device="cpu")
+  png = demo(out=tmp_path, steps=12, device="cpu", map_policy="none")
   assert len(seen) == 12
   for got, want in seen:
-    assert got.shape == want.shape == (1, 130) and torch.equal(got, want)
+    assert got.shape == want.shape == (2, 130) and torch.equal(got, want)  # world 0: the policy, world 1: the frontier explorer
   assert len({float(g[0, -1]) for g, _ in seen}) > 1, "U never changed: the observation is not the live one"
   _busy_png(png)
   out = capsys.readouterr().out
   assert "env1_uncertainty" in out and "frontier" in out and "explored" in out and "ATE" in out
 
 
-def test_demo_starts_both_agents_from_the_same_pose(tmp_path, monkeypatch):
-  import aslam.eval.run as R
+@pytest.mark.parametrize("separate", [False, True], ids=["one_env", "env_each"])
+def test_demo_starts_both_agents_from_the_same_pose(tmp_path, plotted, separate, capsys):
+  demo(out=tmp_path, steps=5, num_envs=2, device="cpu", baseline="wander", map_policy="none", separate=separate)
+  assert [r.agent for r in plotted][1] == "wander" and all(r.scene == "env2" and r.runs == 2 for r in plotted)
+  np.testing.assert_array_equal(plotted[0].starts, plotted[1].starts)
+  assert len({tuple(s) for s in plotted[0].starts}) == 2, "the two runs of an agent start apart"
+  assert ("one env each" in capsys.readouterr().out) == separate
 
-  calls = []
-  real = R.evaluate_scene
-  monkeypatch.setattr(R, "evaluate_scene", lambda a, s, o, starts=None, log=print: calls.append(real(a, s, o, starts=starts, log=log)) or calls[-1])
-  demo(out=tmp_path, steps=5, num_envs=2, device="cpu", baseline="wander")
-  assert [r.agent for r in calls][1] == "wander" and all(r.scene == "env2" and r.runs == 2 for r in calls)
-  np.testing.assert_array_equal(calls[0].starts, calls[1].starts)
+
+def test_demo_shows_a_map_policy_first_beside_the_frontier_and_the_paper_policy(tmp_path, plotted, make_checkpoint, monkeypatch, capsys):
+  """With a map policy (here a random one), three agents from one start, side by side in one env;
+  the map policy's actor is fed the env's 'map' crops."""
+  ck = make_checkpoint(tmp_path / "model_1.pt", "map")
+  groups: list[tuple] = []
+  act = PolicyAgent.act
+
+  def spy(self, env):
+    obs = env.get_observations()
+    groups.append((self.train_cfg.env.variant, tuple(obs.keys()), tuple(obs["map"].shape)))
+    return act(self, env)
+
+  monkeypatch.setattr(PolicyAgent, "act", spy)
+  png = demo(out=tmp_path / "out", steps=6, device="cpu", map_policy=str(ck))
+  names = [r.agent for r in plotted]
+  assert names[0].startswith("ppo_map:") and names[1] == "frontier" and names[2].startswith("ppo_uncertainty:"), names
+  assert all(r.runs == 1 and r.best_map.size > 0 for r in plotted)
+  np.testing.assert_array_equal(plotted[0].starts, plotted[1].starts)
+  np.testing.assert_array_equal(plotted[0].starts, plotted[2].starts)
+  assert {g[0] for g in groups} == {"map", "uncertainty"} and all("map" in g[1] and g[2] == (3, 8, 32, 32) for g in groups)
+  _busy_png(png, min_width=2000)
+  out = capsys.readouterr().out
+  assert "3 agents side by side in one env" in out and out.count("explored") == 3
+
+
+def test_demo_without_the_shipped_map_policy_falls_back_to_two_agents(tmp_path, plotted, capsys):
+  import aslam.demo as D
+  from aslam.rl.runner import shipped_policies
+
+  assert D.MAP_POLICY not in shipped_policies() or pytest.skip("the map policy is shipped")
+  demo(out=tmp_path, steps=3, device="cpu", baseline="wander")
+  assert [r.agent for r in plotted][1:] == ["wander"] and plotted[0].agent.startswith("ppo_uncertainty")
+  assert f"no map policy shipped ({D.MAP_POLICY})" in capsys.readouterr().out
+
+
+def test_demo_gif_of_a_held_out_layout(tmp_path, make_checkpoint):
+  """--gif: the map policy beside the frontier explorer on procedural:test:1, one frame every
+  --gif-every steps recorded during the rollout; nothing else is written."""
+  ck = make_checkpoint(tmp_path / "model_1.pt", "map")
+  gif = tmp_path / "anim" / "demo.gif"
+  path = demo(out=tmp_path / "unused", gif=gif, steps=12, gif_every=4, device="cpu", map_policy=str(ck))
+  assert path == gif and gif.is_file()
+  with Image.open(gif) as im:
+    assert im.format == "GIF" and im.n_frames == 3 and im.size[0] > 800
+    im.seek(2)
+    assert np.asarray(im.convert("L")).std() > 20
+  assert sorted(p.name for p in gif.parent.iterdir()) == ["demo.gif"] and not (tmp_path / "unused").exists()
+
+
+def test_gif_is_never_left_half_written(tmp_path, monkeypatch):
+  """An error while the GIF is being written leaves the previous GIF as it was and no temporary."""
+  from aslam.eval.animation import write_gif
+
+  rng = np.random.default_rng(0)
+  gt = np.cumsum(rng.normal(0, 0.05, (31, 3)), axis=0)
+  panel = {
+    "name": "a",
+    "maps": rng.integers(0, 256, (3, 20, 30), dtype=np.uint8),
+    "gt": gt,
+    "est": gt + 0.02,
+    "curve": ([0, 10, 20, 30], [5, 10, 20, 30]),
+  }
+  path = tmp_path / "a.gif"
+  write_gif(path, [10, 20, 30], [panel, dict(panel, name="b")], (0.0, 3.0, 0.0, 2.0), title="t")
+  with Image.open(path) as im:
+    assert im.n_frames == 3
+  before = path.read_bytes()
+  real = Image.Image.save
+
+  def failing(self, fp, *a, **kw):
+    real(self, fp, *a, **kw)  # the bytes are there ...
+    raise OSError("disk full")  # ... and then the writer fails
+
+  monkeypatch.setattr(Image.Image, "save", failing)
+  with pytest.raises(OSError, match="disk full"):
+    write_gif(path, [10, 20, 30], [panel], (0.0, 3.0, 0.0, 2.0))
+  assert path.read_bytes() == before and sorted(p.name for p in tmp_path.iterdir()) == ["a.gif"]
+  with pytest.raises(ValueError, match="2 maps for 3 frames"):
+    write_gif(tmp_path / "b.gif", [10, 20, 30], [dict(panel, maps=panel["maps"][:2])], (0.0, 3.0, 0.0, 2.0))
+  assert not (tmp_path / "b.gif").exists()
+
+
+@pytest.mark.parametrize(
+  "args, match",
+  [
+    (["--gif", "x.png"], "must name a .gif"),
+    (["--gif", "x.gif", "--steps", "5000", "--gif-every", "1"], "raise --gif-every"),
+    (["--gif", "x.gif", "--gif-every", "0"], "--gif-every"),
+  ],
+)
+def test_bad_gif_arguments_are_one_line(tmp_path, monkeypatch, capsys, args, match):
+  from aslam.cli import main
+
+  monkeypatch.chdir(tmp_path)
+  with pytest.raises(SystemExit) as e:
+    main(["demo", *args])
+  err = capsys.readouterr().err
+  assert e.value.code == 2 and match in err and len(err.strip().splitlines()) == 1, err
+  assert list(tmp_path.iterdir()) == []

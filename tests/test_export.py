@@ -172,6 +172,24 @@ def test_slim_policy_loads_like_the_checkpoint(tmp_path: Path, make_checkpoint):
   assert cfg.env.variant == "uncertainty"
 
 
+def test_an_old_shipped_checkpoint_exports_as_before(tmp_path: Path):
+  """env1_uncertainty (trained before the map variant existed): inputs obs and h_in only, no map
+  fields in policy.json, ONNX equal to the torch actor over a few steps."""
+  files = export("env1_uncertainty", out_dir=tmp_path, torchscript=False, slim=False)
+  meta = read_policy_meta(files["meta"])
+  assert "map_obs" not in meta and "map_input" not in meta and list(meta["inputs"]) == ["obs", "h_in"]
+  sess = ort.InferenceSession(files["onnx"], providers=["CPUExecutionProvider"])
+  assert [i.name for i in sess.get_inputs()] == ["obs", "h_in"]
+  actor, cfg, _ = load_policy("env1_uncertainty")
+  obs, h = _observations(4, 2, 130), np.zeros((1, 2, 256), np.float32)
+  actor.reset()
+  with torch.inference_mode():
+    for t in range(4):
+      ref = action_to_command(actor(TensorDict({"policy": obs[t]}, batch_size=[2])), cfg.env.action)
+      cmd, _, h = sess.run(None, {"obs": obs[t].numpy(), "h_in": h})
+      assert float(np.abs(cmd - ref.numpy()).max()) < 1e-5
+
+
 def test_shipped_policy_loads_by_name():
   from aslam.rl.runner import find_checkpoint, shipped_policies
 

@@ -117,16 +117,19 @@ def _run(agents, scene: str, opts, separate: bool, recorder_every: int = 0):
     mixed = MixedAgent(agents, block=block, env_config=shared)
     rec = FrameRecorder([j * block for j in range(k)], recorder_every) if recorder_every else None
     r = evaluate_scene(mixed, scene, opts, log=lambda s: None, blocks=k, on_step=rec, keep_maps=True)
+    if rec is not None:
+      rec.complete(opts.steps, r.maps[rec.worlds])
     results = [select_runs(r, list(mixed.worlds(j)), agent=a.name) for j, a in enumerate(agents)]
     frames = [rec.frames(j) for j in range(k)] if rec is not None else None
     return results, frames, rec.steps if rec is not None else None, True
   results, frames, steps, starts = [], [], None, None
   for a in agents:
     rec = FrameRecorder([0], recorder_every) if recorder_every else None
-    r = evaluate_scene(a, scene, opts, starts=starts, log=lambda s: None, on_step=rec)
+    r = evaluate_scene(a, scene, opts, starts=starts, log=lambda s: None, on_step=rec, keep_maps=rec is not None)
     starts = r.starts  # the others start where the first did
     results.append(r)
     if rec is not None:
+      rec.complete(opts.steps, r.maps[rec.worlds])  # every agent's GIF has the same frames
       frames.append(rec.frames(0))
       steps = rec.steps
   return results, (frames if recorder_every else None), steps, False

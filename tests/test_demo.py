@@ -157,6 +157,23 @@ def test_gif_is_never_left_half_written(tmp_path, monkeypatch):
   assert not (tmp_path / "b.gif").exists()
 
 
+def test_frame_recorder_keeps_every_nth_step_and_completes_an_early_end():
+  from types import SimpleNamespace
+
+  from aslam.eval.animation import FrameRecorder
+
+  lo = torch.zeros(3, 4, 5)
+  lo[2] = 50.0
+  env = SimpleNamespace(slam=SimpleNamespace(logodds=lo))
+  rec = FrameRecorder([0, 2], every=5)
+  for t in range(1, 12):
+    rec(t, env, None)
+  assert rec.steps == [5, 10] and rec.maps[0].shape == (2, 4, 5) and rec.maps[0].dtype == np.uint8
+  assert int(rec.maps[0][0].max()) == 128 and int(rec.maps[0][1].min()) == 255  # unknown, occupied
+  rec.complete(22, -50.0 * np.ones((2, 4, 5)))  # the rollout stopped at step 11: its final maps hold on
+  assert rec.steps == [5, 10, 15, 20] and int(rec.frames(1)[-1].max()) == 0 and rec.frames(0).shape == (4, 4, 5)
+
+
 @pytest.mark.parametrize(
   "args, match",
   [

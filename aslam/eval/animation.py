@@ -34,9 +34,23 @@ class FrameRecorder:
   def __call__(self, t: int, env, active: torch.Tensor) -> None:
     if t % self.every:
       return
-    lo = env.slam.logodds[self.worlds].float().clamp(-50.0, 50.0)
-    self.maps.append(torch.round(255.0 * torch.sigmoid(lo)).to(torch.uint8).cpu().numpy())
+    self.maps.append(self._occupancy(env.slam.logodds[self.worlds]))
     self.steps.append(int(t))
+
+  @staticmethod
+  def _occupancy(logodds) -> np.ndarray:
+    lo = torch.as_tensor(logodds).float().clamp(-50.0, 50.0)
+    return torch.round(255.0 * torch.sigmoid(lo)).to(torch.uint8).cpu().numpy()
+
+  def complete(self, steps: int, final_logodds) -> None:
+    """Snapshots up to step ``steps``: a rollout that stopped early (every run had ended) holds its
+    final maps ``final_logodds`` (len(worlds), H, W) from then on."""
+    last = self.steps[-1] if self.steps else 0
+    missing = list(range(last + self.every, steps + 1, self.every))  # the steps are multiples of every
+    if missing:
+      occ = self._occupancy(final_logodds)
+      self.maps += [occ] * len(missing)
+      self.steps += missing
 
   def frames(self, k: int) -> np.ndarray:
     """(F, H, W) snapshots of the k-th recorded world."""
@@ -101,8 +115,8 @@ def write_gif(
     (est,) = ax.plot([], [], "--", color="tab:red", lw=0.9, label="SLAM estimate")
     (gt,) = ax.plot([], [], "-", color="tab:green", lw=1.2, label="ground truth")
     g0 = np.asarray(p["gt"])
-    ax.plot(g0[0, 0], g0[0, 1], "o", color="tab:orange", ms=7, mec="k", label="start")
-    (robot,) = ax.plot([], [], "o", color=colors[j % len(colors)], ms=6, mec="k")
+    ax.plot(g0[0, 0], g0[0, 1], "s", color="w", ms=6, mec="k", label="start")
+    (robot,) = ax.plot([], [], "o", color=colors[j % len(colors)], ms=8, mec="k", label="robot (its curve's colour)")
     ax.set_xlim(*xlim)
     ax.set_ylim(*ylim)
     ax.set_aspect("equal")

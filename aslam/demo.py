@@ -77,13 +77,22 @@ _EVAL_SET = ("episode_length", "auto_reset", "collision_range", "terminate_on_co
 
 def _comparable(cfg):
   """``cfg`` with everything that may differ between agents sharing one evaluation env blanked: what
-  the evaluation sets (scene, worlds, seed, device, layouts, randomization, SLAM grid, episode rules),
+  the evaluation sets (scene, worlds, seed, device, layouts, randomization, contact capacity, SLAM grid, episode rules),
   the reward, and the variant's own additions (map crops, privileged critic group)."""
   from aslam.env.config import EnvConfig
 
   d = EnvConfig()
   sim = dataclasses.replace(
-    cfg.sim, scene="", num_envs=1, seed=0, device="cpu", randomize=d.sim.randomize, layouts=d.sim.layouts, spawn_margin=d.sim.spawn_margin
+    cfg.sim,
+    scene="",
+    num_envs=1,
+    seed=0,
+    device="cpu",
+    randomize=d.sim.randomize,
+    layouts=d.sim.layouts,
+    spawn_margin=d.sim.spawn_margin,
+    nconmax=None,
+    njmax=None,
   )
   slam = dataclasses.replace(cfg.warp_slam, grid_size=d.warp_slam.grid_size, grid_origin=d.warp_slam.grid_origin)
   blank = {k: getattr(d, k) for k in _EVAL_SET}

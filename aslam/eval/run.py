@@ -179,12 +179,15 @@ def default_runs(device: str) -> int:
 
 def eval_env_config(base: EnvConfig, scene: str, raster: FreeSpaceRaster, opts: EvalOptions, device: str) -> EnvConfig:
   """``base`` (an agent's environment: the checkpoint's for a policy, defaults for the baselines)
-  with the evaluation's scene, worlds, seed, device, SLAM grid covering the scene, episode end
-  rules and no auto-reset (the agents' commands go in as they are: ``ActiveSlamEnv.step_command``)."""
+  with the evaluation's scene, worlds, seed, device, contact capacity, SLAM grid covering the scene,
+  episode end rules and no auto-reset (the agents' commands go in as they are: ``ActiveSlamEnv.step_command``)."""
   runs = opts.runs if opts.runs is not None else default_runs(device)
   sim = dataclasses.replace(base.sim, scene=scene, num_envs=runs, seed=opts.seed, device=device, spawn_margin=opts.spawn_margin)
   # the evaluation is nominal: no domain randomization; procedural scenes: the default generator, world i = layout i
   sim = dataclasses.replace(sim, randomize=RandomizationConfig(), layouts=LayoutPoolConfig(redraw="cycle", clearance=opts.spawn_clearance))
+  # contact capacity is the evaluation's, sized from its scene (a checkpoint from before that sizing stores
+  # the old fixed 8 contacts per world, which a robot against a wall overflows)
+  sim = dataclasses.replace(sim, nconmax=None, njmax=None)
   size, origin = _slam_grid(raster, base.warp_slam.resolution, opts.slam_margin)
   slam = dataclasses.replace(base.warp_slam, grid_size=size, grid_origin=origin)
   return dataclasses.replace(

@@ -70,7 +70,7 @@ def _plan(rng: np.random.Generator, poses_for) -> list[tuple[np.ndarray, np.ndar
 
 
 def _run(lidar, randomizer, plan) -> dict[str, np.ndarray]:
-  """Scans as BatchSim does: at a reset the randomizer draws, then the lidar scans (and randomizes)."""
+  """Scans as BatchSim does: at a reset the randomizer draws, then the lidar scans."""
   rec = {"true": [], "ranges": [], "min": []}
   for poses, mask, counter in plan:
     qpos = wp.array(poses, dtype=float, device="cpu")
@@ -78,8 +78,6 @@ def _run(lidar, randomizer, plan) -> dict[str, np.ndarray]:
     if randomizer is not None:
       randomizer.draw(m, c)
     lidar.scan(qpos, m, c)
-    if randomizer is not None and hasattr(randomizer, "scan"):
-      randomizer.scan(m, c)
     rec["true"].append(lidar.true_dist.numpy().copy())
     rec["ranges"].append(lidar.ranges.numpy().copy())
     rec["min"].append(lidar.min_range.numpy().copy())
@@ -130,7 +128,7 @@ def _pool_case(grid: float, randomize: RandomizationConfig | None) -> dict[str, 
   ids = np.arange(n) % len(bank.names)
   layouts.assign(torch.as_tensor(ids))
   layouts.apply(wp.ones(n, dtype=int, device="cpu"))
-  lidar = L.PoolLidar(LIDAR, layouts, n, (0, 1, 2), MOUNT, "cpu", seed=11)
+  lidar = Lidar(LIDAR, None, n, (0, 1, 2), MOUNT, -1, "cpu", seed=11, scene=layouts.lidar_scene(MOUNT[2]))
   rz = Randomizer(randomize, SimConfig(lidar=LIDAR), lidar, n, "cpu", 11) if randomize else None
   rng = np.random.default_rng(2)
   return _run(lidar, rz, _plan(rng, lambda r: bank.spawn[ids, r.integers(0, 16, n)]))

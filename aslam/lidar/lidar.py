@@ -1,4 +1,4 @@
-"""Batched 2D lidar: one fused Warp kernel casts, adds noise, quantizes and clamps.
+"""Batched 2D lidar: one Warp kernel casts, adds noise, dropouts and outliers, quantizes and clamps.
 
 Conventions (docs/sim.md):
 - beam i points at angle ``-fov/2 + i * fov / (n_beams - 1)`` from the robot's heading,
@@ -11,23 +11,53 @@ Conventions (docs/sim.md):
 - noise is drawn from a counter-based stream per (seed, world, scan counter, beam), so
   resetting some worlds never changes what another world sees.
 
-Backends: ``mesh`` (default) casts against one Warp BVH of the static scene shared by all
-worlds; ``mjwarp`` calls ``mujoco_warp.rays`` on the MJWarp model (optionally with its
-per-world BVH), kept as a reference and for the benchmark.
+One ray-casting path: ``scan_kernel`` is generic over the kind of scene (a Warp struct, one
+``cast`` overload per kind), and every option is data:
+
+- the scene: ``SharedMesh``, one Warp BVH of the static scene shared by all worlds (backend
+  ``mesh``, the default: meshes, planes, height fields and primitives as triangles);
+  ``WorldPrimitives`` / ``WorldPrimitiveGrid``, per-world 2D boxes, circles and triangles
+  (aslam.sim.layouts), tested all or through a uniform grid; ``RayDistances``, distances cast by
+  ``mujoco_warp.rays`` on the MJWarp model (backend ``mjwarp``, optionally with its per-world
+  BVH), kept as a reference and for the benchmark;
+- per-world tables of one row (every world) or N rows (one per world): the beam angles (NaN: no
+  return), the lidar mount, and the sensor (noise sd, dropout and outlier probability), which
+  aslam.sim.randomize fills for domain randomization.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import mujoco
 import numpy as np
 import warp as wp
 
+from aslam.lidar.primitives import first_cross, ray_primitive, vec6f
 from aslam.lidar.scene_mesh import static_scene_triangles
 
-__all__ = ["LidarConfig", "LidarGeometry", "Lidar", "hash_seed"]
+__all__ = [
+  "LidarConfig",
+  "LidarGeometry",
+  "Lidar",
+  "hash_seed",
+  "SharedMesh",
+  "WorldPrimitives",
+  "WorldPrimitiveGrid",
+  "RayDistances",
+  "scan_kernel",
+  "min_range_kernel",
+  "SENSOR_NOISE",
+  "SENSOR_DROPOUT",
+  "SENSOR_OUTLIER",
+  "NSENSOR",
+]
+
+SENSOR_NOISE, SENSOR_DROPOUT, SENSOR_OUTLIER = 0, 1, 2
+"""Columns of a lidar's sensor table: range noise sd (m), per-beam probability of no return, of a spurious short return."""
+NSENSOR = 3
 
 
 @dataclass(frozen=True, eq=False)
@@ -104,14 +134,153 @@ def lidar_reading(hit: bool, d: float, rng: wp.uint32, noise_sd: float, resoluti
   return wp.clamp(r, rmin, rmax)
 
 
+# --- the kinds of scene a beam is cast against ------------------------------------------------
+
+
+@wp.struct
+class SharedMesh:
+  """One BVH of the static scene, shared by every world (meshes, planes, height fields and primitives,
+  triangulated by ``static_scene_triangles``)."""
+
+  mesh: wp.uint64
+
+
+@wp.struct
+class WorldPrimitives:
+  """Per-world 2D primitive records (``aslam.lidar.primitives``) in slot groups of one kind; every used
+  record of the beam's world is tested."""
+
+  group_start: wp.array[int]
+  """(G,) first slot of each group."""
+  group_kind: wp.array[int]
+  """(G,) primitive kind of each group's slots."""
+  rec: wp.array2d[vec6f]
+  """(N, K) records per world and slot."""
+  count: wp.array2d[int]
+  """(N, G) used slots per world and group (used slots come first in their group)."""
+
+
+@wp.struct
+class WorldPrimitiveGrid:
+  """The same per-world records, reached through a per-layout uniform grid of slot lists: a beam tests
+  the slots of the cells it crosses (Amanatides-Woo walk) and stops at the first cell that holds a hit."""
+
+  slot_kind: wp.array[int]
+  """(K,) primitive kind of each slot."""
+  origin: wp.vec2
+  """Lower-left corner of the grid (m)."""
+  cell: float
+  """Cell size (m)."""
+  nx: int
+  ny: int
+  cell_count: wp.array2d[int]
+  """(L, nx * ny) slots listed per layout and cell (cell index cy * nx + cx)."""
+  cell_items: wp.array3d[int]
+  """(L, nx * ny, M) slot ids."""
+  layout: wp.array[int]
+  """(N,) the layout each world shows (its row of the cell lists)."""
+  rec: wp.array2d[vec6f]
+  """(N, K) records per world and slot."""
+
+
+@wp.struct
+class RayDistances:
+  """Distances already cast elsewhere (``mujoco_warp.rays``), -1 for no hit: the beam reads its own."""
+
+  dist: wp.array2d[float]
+  """(N, n_beams)."""
+
+
+@wp.func
+def cast(scene: SharedMesh, w: int, b: int, origin: wp.vec3, direction: wp.vec3, limit: float) -> float:
+  """Distance along beam b of world w to the scene, up to ``limit``; -1 for no hit (one overload per kind)."""
+  q = wp.mesh_query_ray(scene.mesh, origin, direction, limit)
+  if q.result:
+    return q.t
+  return -1.0
+
+
+@wp.func
+def cast(scene: WorldPrimitives, w: int, b: int, origin: wp.vec3, direction: wp.vec3, limit: float) -> float:  # noqa: F811 (a Warp overload)
+  best = limit
+  for gi in range(scene.group_start.shape[0]):
+    s0 = scene.group_start[gi]
+    kind = scene.group_kind[gi]
+    for k in range(s0, s0 + scene.count[w, gi]):
+      t = ray_primitive(kind, origin[0], origin[1], direction[0], direction[1], scene.rec[w, k])
+      if t >= 0.0 and t < best:
+        best = t
+  if best < limit:
+    return best
+  return -1.0
+
+
+@wp.func
+def cast(scene: WorldPrimitiveGrid, w: int, b: int, origin: wp.vec3, direction: wp.vec3, limit: float) -> float:  # noqa: F811 (a Warp overload)
+  ox = origin[0]
+  oy = origin[1]
+  dx = direction[0]
+  dy = direction[1]
+  lay = scene.layout[w]
+  best = limit
+  # Amanatides-Woo walk over the cells the beam crosses (lengths in cells)
+  gx = (ox - scene.origin[0]) / scene.cell
+  gy = (oy - scene.origin[1]) / scene.cell
+  cx = int(wp.floor(gx))
+  cy = int(wp.floor(gy))
+  sx = 1
+  if dx < 0.0:
+    sx = -1
+  sy = 1
+  if dy < 0.0:
+    sy = -1
+  tdx = 1.0e30
+  if wp.abs(dx) > 1.0e-9:
+    tdx = 1.0 / wp.abs(dx)
+  tdy = 1.0e30
+  if wp.abs(dy) > 1.0e-9:
+    tdy = 1.0 / wp.abs(dy)
+  tmx = first_cross(gx, dx)
+  tmy = first_cross(gy, dy)
+  for _step in range(scene.nx + scene.ny + 2):
+    if cx < 0 or cy < 0 or cx >= scene.nx or cy >= scene.ny:
+      break
+    c = cy * scene.nx + cx
+    for j in range(scene.cell_count[lay, c]):
+      k = scene.cell_items[lay, c, j]
+      t = ray_primitive(scene.slot_kind[k], ox, oy, dx, dy, scene.rec[w, k])
+      if t >= 0.0 and t < best:
+        best = t
+    t_exit = wp.min(tmx, tmy) * scene.cell
+    if best <= t_exit or t_exit > limit:
+      break
+    if tmx < tmy:
+      tmx = tmx + tdx
+      cx = cx + sx
+    else:
+      tmy = tmy + tdy
+      cy = cy + sy
+  if best < limit:
+    return best
+  return -1.0
+
+
+@wp.func
+def cast(scene: RayDistances, w: int, b: int, origin: wp.vec3, direction: wp.vec3, limit: float) -> float:  # noqa: F811 (a Warp overload)
+  return scene.dist[w, b]
+
+
+# --- the one scan kernel -------------------------------------------------------------------------
+
+
 @wp.kernel
-def _scan_mesh(
+def scan_kernel(
   # Model:
-  mesh: wp.uint64,
+  scene: Any,
   angles: wp.array2d[float],
-  mount: wp.vec3,
+  mount: wp.array[wp.vec3],
+  sensor: wp.array2d[float],
   qadr: wp.vec3i,
-  noise_sd: float,
   resolution: float,
   rmin: float,
   rmax: float,
@@ -124,22 +293,34 @@ def _scan_mesh(
   true_out: wp.array2d[float],
   ranges_out: wp.array2d[float],
 ):
+  """Casts beam b of world w against ``scene`` (any kind above), then noise, dropout and outliers.
+  Tables of one row serve every world, of N rows one world each (row w % rows): ``angles`` (NaN: no
+  return), ``mount`` and ``sensor`` (noise sd, dropout and outlier probability, SENSOR_*)."""
   w, b = wp.tid()
   if mask_in[w] == 0:
     return
-  # angles (1, B) shared, or (N, B) per world (randomized sensors); NaN: outside the field of view
   a = angles[w % angles.shape[0], b]
-  hit = False
   d = float(-1.0)
-  if wp.isfinite(a):
-    origin, direction = beam_ray(qpos_in, w, qadr, mount, a)
-    q = wp.mesh_query_ray(mesh, origin, direction, rmax * 2.0)
-    if q.result:
-      d = q.t
-      hit = True
+  if wp.isfinite(a):  # NaN: outside a randomized field of view, no return
+    origin, direction = beam_ray(qpos_in, w, qadr, mount[w % mount.shape[0]], a)
+    d = cast(scene, w, b, origin, direction, 2.0 * rmax)
   true_out[w, b] = d
+  s = w % sensor.shape[0]
   rng = wp.rand_init(hash_seed(seed, w), counter_in[w] * angles.shape[1] + b)
-  ranges_out[w, b] = lidar_reading(hit, d, rng, noise_sd, resolution, rmin, rmax)
+  r = lidar_reading(d >= 0.0, d, rng, sensor[s, SENSOR_NOISE], resolution, rmin, rmax)
+  drop = sensor[s, SENSOR_DROPOUT]
+  spurious = drop + sensor[s, SENSOR_OUTLIER]
+  if spurious > 0.0:
+    u = wp.randf(rng)
+    if u < drop:
+      r = rmax  # no return
+    elif u < spurious:
+      r = rmin + wp.randf(rng) * (r - rmin)  # a spurious short return
+  ranges_out[w, b] = r
+
+
+for _kind in (SharedMesh, WorldPrimitives, WorldPrimitiveGrid, RayDistances):
+  wp.overload(scan_kernel, {"scene": _kind})
 
 
 @wp.kernel
@@ -161,57 +342,42 @@ def _ray_setup(
 
 
 @wp.kernel
-def _noise_from_dist(
-  # Model:
-  nbeam: int,
-  noise_sd: float,
-  resolution: float,
-  rmin: float,
-  rmax: float,
-  seed: int,
+def min_range_kernel(
   # Data in:
-  dist_in: wp.array2d[float],
-  mask_in: wp.array[int],
-  counter_in: wp.array[int],
-  # Data out:
-  true_out: wp.array2d[float],
-  ranges_out: wp.array2d[float],
-):
-  w, b = wp.tid()
-  if mask_in[w] == 0:
-    return
-  d = dist_in[w, b]
-  true_out[w, b] = d
-  rng = wp.rand_init(hash_seed(seed, w), counter_in[w] * nbeam + b)
-  ranges_out[w, b] = lidar_reading(d >= 0.0, d, rng, noise_sd, resolution, rmin, rmax)
-
-
-@wp.kernel
-def _min_range(
-  nbeam: int,
   ranges_in: wp.array2d[float],
   mask_in: wp.array[int],
+  # Data out:
   min_out: wp.array[float],
 ):
   w = wp.tid()
   if mask_in[w] == 0:
     return
   m = ranges_in[w, 0]
-  for b in range(1, nbeam):
+  for b in range(1, ranges_in.shape[1]):
     m = wp.min(m, ranges_in[w, b])
   min_out[w] = m
 
 
 class Lidar:
-  """Lidar for N worlds of one scene. ``scan`` is a few launches, graph-capturable.
+  """Lidar for N worlds. ``scan`` is two launches of the kernels above (the mjwarp backend casts
+  with ``mujoco_warp.rays`` first), graph-capturable: nothing is read back to the host.
+
+  The scene the beams are cast against is ``scene`` (a ``WorldPrimitives`` or ``WorldPrimitiveGrid``
+  of per-world layouts, aslam.sim.layouts) or, when None, built from the static geoms of ``mjm``
+  (backend 'mesh': one shared BVH; 'mjwarp': MJWarp's own ray casts).
 
   Attributes (Warp arrays, allocated once):
     true_dist: (nworld, n_beams) exact distance before noise, -1 for no hit.
     ranges: (nworld, n_beams) readings (see module conventions).
     min_range: (nworld,) smallest reading of the last scan.
+    angle_table, mount_table, sensor: the per-world option tables of ``scan_kernel`` (one row: the
+      nominal values for every world); aslam.sim.randomize replaces them with per-world tables.
+    noise_seed: the seed of the noise stream.
   """
 
-  def __init__(self, cfg: LidarConfig, mjm: mujoco.MjModel, nworld: int, qpos_adr, mount, robot_body: int, device, seed: int = 0, m=None, d=None):
+  def __init__(
+    self, cfg: LidarConfig, mjm: mujoco.MjModel, nworld: int, qpos_adr, mount, robot_body: int, device, seed: int = 0, m=None, d=None, scene=None
+  ):
     if cfg.n_beams < 2:
       raise ValueError(f"lidar needs at least 2 beams, got {cfg.n_beams}")
     if not (0 < cfg.min_range < cfg.max_range):
@@ -221,7 +387,7 @@ class Lidar:
     self.cfg = cfg
     self.nworld = nworld
     self.device = device
-    self.seed = int(seed)
+    self.noise_seed = int(seed)
     self.qadr = wp.vec3i(*[int(a) for a in qpos_adr])
     self.mount = wp.vec3(*[float(v) for v in mount])
     ang = -cfg.fov / 2 + np.arange(cfg.n_beams) * cfg.fov / (cfg.n_beams - 1)
@@ -230,10 +396,19 @@ class Lidar:
     self.angle_table = wp.array(self.angles_np[None], dtype=float, device=device)
     """(1, B) the nominal beam angles, or (N, B) per world: the angle each beam is cast at (NaN: no
     return); aslam.sim.randomize sets a per-world table for randomized beam counts and fields of view."""
+    self.mount_table = wp.array([self.mount], dtype=wp.vec3, device=device)
+    """(1,) the lidar position in the robot frame, or (N,) per world."""
+    sensor = np.zeros((1, NSENSOR), dtype=np.float32)
+    sensor[0, SENSOR_NOISE] = cfg.noise_sd
+    self.sensor = wp.array(sensor, dtype=float, device=device)
+    """(1, >= NSENSOR) noise sd, dropout and outlier probability (columns SENSOR_*), or one row per world."""
     self.true_dist = wp.zeros((nworld, cfg.n_beams), dtype=float, device=device)
     self.ranges = wp.full((nworld, cfg.n_beams), cfg.max_range, dtype=float, device=device)
     self.min_range = wp.full(nworld, cfg.max_range, dtype=float, device=device)
-    if cfg.backend == "mesh":
+    self._rays = None
+    if scene is not None:
+      self.scene = scene
+    elif cfg.backend == "mesh":
       verts, faces, _ = static_scene_triangles(mjm, groups=cfg.groups, exclude_body=robot_body)
       if len(faces) == 0:
         raise ValueError(f"lidar: the scene has no static geometry in groups {cfg.groups} to cast against")
@@ -242,63 +417,66 @@ class Lidar:
         indices=wp.array(faces.ravel(), dtype=int, device=device),
       )
       self.ntri = len(faces)
+      self.scene = SharedMesh()
+      self.scene.mesh = self.mesh.id
     else:
-      import mujoco_warp as mjw
-
-      self._mjw = mjw
-      self._m, self._d = m, d
-      self._pnt = wp.zeros((nworld, cfg.n_beams), dtype=wp.vec3, device=device)
-      self._vec = wp.zeros((nworld, cfg.n_beams), dtype=wp.vec3, device=device)
-      self._dist = wp.zeros((nworld, cfg.n_beams), dtype=float, device=device)
-      self._geomid = wp.zeros((nworld, cfg.n_beams), dtype=int, device=device)
-      self._normal = wp.zeros((nworld, cfg.n_beams), dtype=wp.vec3, device=device)
-      self._bodyexclude = wp.full(cfg.n_beams, robot_body, dtype=int, device=device)
-      from mujoco_warp._src.types import vec6
-
-      self._geomgroup = vec6(*[1 if g in cfg.groups else 0 for g in range(6)])
-      self._rc = None
-      if cfg.mjwarp_bvh:
-        self._rc = mjw.create_render_context(
-          mjm, nworld=nworld, cam_res=(1, 1), render_rgb=False, render_depth=False, enabled_geom_groups=list(cfg.groups)
-        )
+      self._rays = _MjwarpRays(cfg, mjm, nworld, robot_body, device, m, d)
+      self.scene = RayDistances()
+      self.scene.dist = self._rays.dist
 
   def scan(self, qpos: wp.array, mask: wp.array, counter: wp.array) -> None:
     """Scans the worlds whose ``mask`` is nonzero from the robot pose in ``qpos``."""
     cfg = self.cfg
-    dim = (self.nworld, cfg.n_beams)
-    if cfg.backend == "mesh":
-      wp.launch(
-        _scan_mesh,
-        dim=dim,
-        inputs=[
-          self.mesh.id,
-          self.angle_table,
-          self.mount,
-          self.qadr,
-          cfg.noise_sd,
-          cfg.resolution,
-          cfg.min_range,
-          cfg.max_range,
-          self.seed,
-          qpos,
-          mask,
-          counter,
-        ],
-        outputs=[self.true_dist, self.ranges],
-        device=self.device,
+    if self._rays is not None:
+      self._rays.cast(self.angles, self.mount, self.qadr, qpos)
+    wp.launch(
+      scan_kernel,
+      dim=(self.nworld, cfg.n_beams),
+      inputs=[
+        self.scene,
+        self.angle_table,
+        self.mount_table,
+        self.sensor,
+        self.qadr,
+        cfg.resolution,
+        cfg.min_range,
+        cfg.max_range,
+        self.noise_seed,
+        qpos,
+        mask,
+        counter,
+      ],
+      outputs=[self.true_dist, self.ranges],
+      device=self.device,
+    )
+    wp.launch(min_range_kernel, dim=self.nworld, inputs=[self.ranges, mask], outputs=[self.min_range], device=self.device)
+
+
+class _MjwarpRays:
+  """The 'mjwarp' backend's cast: beam origins and directions, then ``mujoco_warp.rays`` (optionally
+  through MJWarp's BVH render context), into ``dist`` (N, n_beams)."""
+
+  def __init__(self, cfg: LidarConfig, mjm: mujoco.MjModel, nworld: int, robot_body: int, device, m, d):
+    import mujoco_warp as mjw
+    from mujoco_warp._src.types import vec6
+
+    self._mjw, self._m, self._d, self.device = mjw, m, d, device
+    shape = (nworld, cfg.n_beams)
+    self._pnt = wp.zeros(shape, dtype=wp.vec3, device=device)
+    self._vec = wp.zeros(shape, dtype=wp.vec3, device=device)
+    self.dist = wp.zeros(shape, dtype=float, device=device)
+    self._geomid = wp.zeros(shape, dtype=int, device=device)
+    self._normal = wp.zeros(shape, dtype=wp.vec3, device=device)
+    self._bodyexclude = wp.full(cfg.n_beams, robot_body, dtype=int, device=device)
+    self._geomgroup = vec6(*[1 if g in cfg.groups else 0 for g in range(6)])
+    self._rc = None
+    if cfg.mjwarp_bvh:
+      self._rc = mjw.create_render_context(
+        mjm, nworld=nworld, cam_res=(1, 1), render_rgb=False, render_depth=False, enabled_geom_groups=list(cfg.groups)
       )
-    else:
-      wp.launch(_ray_setup, dim=dim, inputs=[self.angles, self.mount, self.qadr, qpos], outputs=[self._pnt, self._vec], device=self.device)
-      if self._rc is not None:
-        self._mjw.refit_bvh(self._m, self._d, self._rc)
-      self._mjw.rays(
-        self._m, self._d, self._pnt, self._vec, self._geomgroup, True, self._bodyexclude, self._dist, self._geomid, self._normal, self._rc
-      )
-      wp.launch(
-        _noise_from_dist,
-        dim=dim,
-        inputs=[cfg.n_beams, cfg.noise_sd, cfg.resolution, cfg.min_range, cfg.max_range, self.seed, self._dist, mask, counter],
-        outputs=[self.true_dist, self.ranges],
-        device=self.device,
-      )
-    wp.launch(_min_range, dim=self.nworld, inputs=[cfg.n_beams, self.ranges, mask], outputs=[self.min_range], device=self.device)
+
+  def cast(self, angles: wp.array, mount: wp.vec3, qadr: wp.vec3i, qpos: wp.array) -> None:
+    wp.launch(_ray_setup, dim=self.dist.shape, inputs=[angles, mount, qadr, qpos], outputs=[self._pnt, self._vec], device=self.device)
+    if self._rc is not None:
+      self._mjw.refit_bvh(self._m, self._d, self._rc)
+    self._mjw.rays(self._m, self._d, self._pnt, self._vec, self._geomgroup, True, self._bodyexclude, self.dist, self._geomid, self._normal, self._rc)

@@ -14,8 +14,9 @@ on the device (``WorldLayouts.apply``, one kernel inside the sim's reset graph):
   ``geom_aabb``, ``geom_rbound`` (``put_model(batch_sizes=...)`` gives them a leading nworld
   dimension, read as ``[worldid % shape[0]]`` by MJWarp's kernels); unused slots are parked 10 km
   away and 100 m below the floor, where the broadphase drops them;
-- lidar: the world's primitive records (``PoolLidar``: an analytic 2D ray cast against the world's
-  used boxes, circles and triangles, no BVH), which are the same numbers the physics got.
+- lidar: the world's primitive records (``WorldLayouts.lidar_scene``: aslam.lidar's analytic 2D ray
+  cast against the world's used boxes, circles and triangles, no BVH), which are the same numbers
+  the physics got.
 
 Which layout comes next is drawn on the device (``draw``: uniform over a window of the bank, the
 curriculum, or ``cycle``), and spawn poses come from that layout's own pool, so automatic resets
@@ -39,7 +40,8 @@ import numpy as np
 import torch
 import warp as wp
 
-from aslam.lidar.lidar import LidarConfig, beam_ray, hash_seed, lidar_reading
+from aslam.lidar.lidar import WorldPrimitiveGrid, WorldPrimitives
+from aslam.lidar.primitives import PRIM_BOX, PRIM_CIRCLE, PRIM_TRIANGLE, vec6f
 from aslam.scenes.maze import MazeLayout, ccw, rect_poly, rough_bumps
 from aslam.scenes.procedural import TRI_PROTOTYPES, ProceduralConfig, heldout_specs, match_prototype, train_specs
 from aslam.scenes.registry import RobotIndex, compose_scene
@@ -48,7 +50,6 @@ __all__ = [
   "LayoutPoolConfig",
   "LayoutBank",
   "WorldLayouts",
-  "PoolLidar",
   "is_procedural",
   "parse_procedural",
   "build_bank",
@@ -59,11 +60,10 @@ __all__ = [
 
 PROTOS = tuple(sorted(TRI_PROTOTYPES))
 """Triangle prototypes in slot-group order."""
-KIND_BOX, KIND_CYL, KIND_TRI0 = 0, 1, 2
+KIND_BOX, KIND_CYL, KIND_TRI0 = PRIM_BOX, PRIM_CIRCLE, PRIM_TRIANGLE
+"""Slot kinds: the lidar's primitive kinds (aslam.lidar.primitives); triangle prototype p is kind KIND_TRI0 + p."""
 PARK = 1.0e4
 """Unused slots sit at (PARK + 2 k, PARK, -100) m."""
-
-vec6f = wp.types.vector(length=6, dtype=wp.float32)
 
 
 @dataclass(frozen=True)
@@ -659,344 +659,31 @@ class WorldLayouts:
     polys = polys + [np.stack([x + r * np.cos(a[:-1]), y + r * np.sin(a[:-1])], 1) for x, y, r in circ]
     return np.concatenate([np.concatenate([p, np.roll(p, -1, axis=0)], axis=1) for p in polys])
 
+  def lidar_scene(self, lidar_height: float) -> WorldPrimitives | WorldPrimitiveGrid:
+    """What the lidar casts against: the worlds' primitive records, through the primitive grid when
+    ``LayoutPoolConfig.lidar_grid`` is set (the same readings either way). ``lidar_height`` (m) must be
+    under the walls, which span the floor to ``wall_height``."""
+    if lidar_height >= self.bank.wall_height:
+      raise ValueError(f"lidar at {lidar_height} m sees over walls of {self.bank.wall_height} m")
+    if self.grid is None:
+      scene = WorldPrimitives()
+      scene.group_start = self.group_start
+      scene.group_kind = self.group_kind
+      scene.rec = self.rec
+      scene.count = self.count
+      return scene
+    g = self.grid
+    scene = WorldPrimitiveGrid()
+    scene.slot_kind = self._slot_kind
+    scene.origin = wp.vec2(*g.origin)
+    scene.cell = g.cell
+    scene.nx, scene.ny = g.dims
+    scene.cell_count = self._cell_count
+    scene.cell_items = self._cell_items
+    scene.layout = self._layout
+    scene.rec = self.rec
+    return scene
+
 
 BATCHED_FIELDS = ("geom_size", "geom_aabb", "geom_rbound")
 """Model fields given a leading nworld dimension for per-world layouts."""
-
-
-# --- the per-world lidar ---------------------------------------------------------------------
-
-
-@wp.func
-def _ray_box(ox: float, oy: float, dx: float, dy: float, r: vec6f) -> float:
-  """Distance along a 2D ray to an oriented box record (cx, cy, cos, sin, hx, hy); -1 for a miss, 0 from inside."""
-  px = ox - r[0]
-  py = oy - r[1]
-  lx = r[2] * px + r[3] * py
-  ly = -r[3] * px + r[2] * py
-  ldx = r[2] * dx + r[3] * dy
-  ldy = -r[3] * dx + r[2] * dy
-  t0 = float(-1.0e30)
-  t1 = float(1.0e30)
-  if wp.abs(ldx) < 1.0e-12:
-    if wp.abs(lx) > r[4]:
-      return -1.0
-  else:
-    a = (-r[4] - lx) / ldx
-    b = (r[4] - lx) / ldx
-    t0 = wp.max(t0, wp.min(a, b))
-    t1 = wp.min(t1, wp.max(a, b))
-  if wp.abs(ldy) < 1.0e-12:
-    if wp.abs(ly) > r[5]:
-      return -1.0
-  else:
-    a = (-r[5] - ly) / ldy
-    b = (r[5] - ly) / ldy
-    t0 = wp.max(t0, wp.min(a, b))
-    t1 = wp.min(t1, wp.max(a, b))
-  if t1 < wp.max(t0, 0.0):
-    return -1.0
-  return wp.max(t0, 0.0)
-
-
-@wp.func
-def _ray_circle(ox: float, oy: float, dx: float, dy: float, r: vec6f) -> float:
-  fx = ox - r[0]
-  fy = oy - r[1]
-  b = fx * dx + fy * dy
-  c = fx * fx + fy * fy - r[2] * r[2]
-  disc = b * b - c
-  if disc < 0.0:
-    return -1.0
-  sq = wp.sqrt(disc)
-  t1 = -b + sq
-  if t1 < 0.0:
-    return -1.0
-  return wp.max(-b - sq, 0.0)
-
-
-@wp.func
-def _ray_segment(ox: float, oy: float, dx: float, dy: float, ax: float, ay: float, bx: float, by: float) -> float:
-  ex = bx - ax
-  ey = by - ay
-  den = dx * ey - dy * ex
-  if wp.abs(den) < 1.0e-12:
-    return -1.0
-  qx = ax - ox
-  qy = ay - oy
-  t = (qx * ey - qy * ex) / den
-  u = (qx * dy - qy * dx) / den
-  if t < 0.0 or u < 0.0 or u > 1.0:
-    return -1.0
-  return t
-
-
-@wp.func
-def _ray_tri(ox: float, oy: float, dx: float, dy: float, r: vec6f) -> float:
-  best = float(-1.0)
-  for e in range(3):
-    i = 2 * e
-    j = 2 * ((e + 1) % 3)
-    t = _ray_segment(ox, oy, dx, dy, r[i], r[i + 1], r[j], r[j + 1])
-    if t >= 0.0 and (best < 0.0 or t < best):
-      best = t
-  return best
-
-
-@wp.func
-def _ray_prim(kind: int, ox: float, oy: float, dx: float, dy: float, r: vec6f) -> float:
-  if kind == 0:
-    return _ray_box(ox, oy, dx, dy, r)
-  if kind == 1:
-    return _ray_circle(ox, oy, dx, dy, r)
-  return _ray_tri(ox, oy, dx, dy, r)
-
-
-@wp.kernel
-def _scan_pool(
-  # Model:
-  group_start: wp.array[int],
-  group_kind: wp.array[int],
-  angles: wp.array2d[float],
-  mount: wp.vec3,
-  qadr: wp.vec3i,
-  noise_sd: float,
-  resolution: float,
-  rmin: float,
-  rmax: float,
-  seed: int,
-  # Data in:
-  rec_in: wp.array2d[vec6f],
-  count_in: wp.array2d[int],
-  qpos_in: wp.array2d[float],
-  mask_in: wp.array[int],
-  counter_in: wp.array[int],
-  # Data out:
-  true_out: wp.array2d[float],
-  ranges_out: wp.array2d[float],
-):
-  w, b = wp.tid()
-  if mask_in[w] == 0:
-    return
-  a = angles[w % angles.shape[0], b]
-  limit = 2.0 * rmax
-  best = limit
-  if not wp.isfinite(a):  # outside a randomized field of view: no return
-    true_out[w, b] = -1.0
-    ranges_out[w, b] = rmax
-    return
-  origin, direction = beam_ray(qpos_in, w, qadr, mount, a)
-  ox = origin[0]
-  oy = origin[1]
-  dx = direction[0]
-  dy = direction[1]
-  for gi in range(group_start.shape[0]):
-    s0 = group_start[gi]
-    kind = group_kind[gi]
-    for k in range(s0, s0 + count_in[w, gi]):
-      t = _ray_prim(kind, ox, oy, dx, dy, rec_in[w, k])
-      if t >= 0.0 and t < best:
-        best = t
-  hit = best < limit
-  d = float(-1.0)
-  if hit:
-    d = best
-  true_out[w, b] = d
-  rng = wp.rand_init(hash_seed(seed, w), counter_in[w] * angles.shape[1] + b)
-  ranges_out[w, b] = lidar_reading(hit, d, rng, noise_sd, resolution, rmin, rmax)
-
-
-@wp.func
-def _first_cross(g: float, d: float) -> float:
-  """Ray length (in cells) from grid coordinate g to the next cell boundary along direction d."""
-  if d > 1.0e-9:
-    return (wp.floor(g) + 1.0 - g) / d
-  if d < -1.0e-9:
-    return (g - wp.floor(g)) / (-d)
-  return 1.0e30
-
-
-@wp.kernel
-def _scan_pool_grid(
-  # Model:
-  slot_kind: wp.array[int],
-  grid_origin: wp.vec2,
-  cell: float,
-  nx: int,
-  ny: int,
-  cell_count: wp.array2d[int],
-  cell_items: wp.array3d[int],
-  angles: wp.array2d[float],
-  mount: wp.vec3,
-  qadr: wp.vec3i,
-  noise_sd: float,
-  resolution: float,
-  rmin: float,
-  rmax: float,
-  seed: int,
-  # Data in:
-  layout_in: wp.array[int],
-  rec_in: wp.array2d[vec6f],
-  qpos_in: wp.array2d[float],
-  mask_in: wp.array[int],
-  counter_in: wp.array[int],
-  # Data out:
-  true_out: wp.array2d[float],
-  ranges_out: wp.array2d[float],
-):
-  w, b = wp.tid()
-  if mask_in[w] == 0:
-    return
-  a = angles[w % angles.shape[0], b]
-  limit = 2.0 * rmax
-  best = limit
-  if not wp.isfinite(a):
-    true_out[w, b] = -1.0
-    ranges_out[w, b] = rmax
-    return
-  origin, direction = beam_ray(qpos_in, w, qadr, mount, a)
-  ox = origin[0]
-  oy = origin[1]
-  dx = direction[0]
-  dy = direction[1]
-  lay = layout_in[w]
-  # Amanatides-Woo walk over the cells the beam crosses (lengths in cells)
-  gx = (ox - grid_origin[0]) / cell
-  gy = (oy - grid_origin[1]) / cell
-  cx = int(wp.floor(gx))
-  cy = int(wp.floor(gy))
-  sx = 1
-  if dx < 0.0:
-    sx = -1
-  sy = 1
-  if dy < 0.0:
-    sy = -1
-  tdx = 1.0e30
-  if wp.abs(dx) > 1.0e-9:
-    tdx = 1.0 / wp.abs(dx)
-  tdy = 1.0e30
-  if wp.abs(dy) > 1.0e-9:
-    tdy = 1.0 / wp.abs(dy)
-  tmx = _first_cross(gx, dx)
-  tmy = _first_cross(gy, dy)
-  for _step in range(nx + ny + 2):
-    if cx < 0 or cy < 0 or cx >= nx or cy >= ny:
-      break
-    c = cy * nx + cx
-    for j in range(cell_count[lay, c]):
-      k = cell_items[lay, c, j]
-      t = _ray_prim(slot_kind[k], ox, oy, dx, dy, rec_in[w, k])
-      if t >= 0.0 and t < best:
-        best = t
-    t_exit = wp.min(tmx, tmy) * cell
-    if best <= t_exit or t_exit > limit:
-      break
-    if tmx < tmy:
-      tmx = tmx + tdx
-      cx = cx + sx
-    else:
-      tmy = tmy + tdy
-      cy = cy + sy
-  hit = best < limit
-  d = float(-1.0)
-  if hit:
-    d = best
-  true_out[w, b] = d
-  rng = wp.rand_init(hash_seed(seed, w), counter_in[w] * angles.shape[1] + b)
-  ranges_out[w, b] = lidar_reading(hit, d, rng, noise_sd, resolution, rmin, rmax)
-
-
-@wp.kernel
-def _min_range(nbeam: int, ranges_in: wp.array2d[float], mask_in: wp.array[int], min_out: wp.array[float]):
-  w = wp.tid()
-  if mask_in[w] == 0:
-    return
-  m = ranges_in[w, 0]
-  for b in range(1, nbeam):
-    m = wp.min(m, ranges_in[w, b])
-  min_out[w] = m
-
-
-class PoolLidar:
-  """The lidar of per-world layouts: the same outputs and conventions as ``aslam.lidar.Lidar``
-  (``true_dist``, ``ranges``, ``min_range``, ``angles_np``), cast analytically in 2D against each
-  world's own used boxes, circles and triangles (walls span the floor to above the beam plane).
-  A beam starting inside an obstacle reads distance 0 (min_range). Cast limit 2 * max_range."""
-
-  def __init__(self, cfg: LidarConfig, layouts: WorldLayouts, nworld: int, qpos_adr, mount, device, seed: int = 0):
-    if cfg.n_beams < 2:
-      raise ValueError(f"lidar needs at least 2 beams, got {cfg.n_beams}")
-    if not (0 < cfg.min_range < cfg.max_range):
-      raise ValueError(f"lidar ranges must satisfy 0 < min_range < max_range, got {cfg.min_range}, {cfg.max_range}")
-    if mount[2] >= layouts.bank.wall_height:
-      raise ValueError(f"lidar at {mount[2]} m sees over walls of {layouts.bank.wall_height} m")
-    self.cfg, self.layouts, self.nworld, self.device, self.seed = cfg, layouts, nworld, device, int(seed)
-    self.qadr = wp.vec3i(*[int(a) for a in qpos_adr])
-    self.mount = wp.vec3(*[float(v) for v in mount])
-    ang = -cfg.fov / 2 + np.arange(cfg.n_beams) * cfg.fov / (cfg.n_beams - 1)
-    self.angles_np = ang.astype(np.float32)
-    self.angles = wp.array(self.angles_np, dtype=float, device=device)
-    self.angle_table = wp.array(self.angles_np[None], dtype=float, device=device)
-    """(1, B) nominal beam angles or (N, B) per world (see aslam.lidar.Lidar.angle_table)."""
-    self.true_dist = wp.zeros((nworld, cfg.n_beams), dtype=float, device=device)
-    self.ranges = wp.full((nworld, cfg.n_beams), cfg.max_range, dtype=float, device=device)
-    self.min_range = wp.full(nworld, cfg.max_range, dtype=float, device=device)
-
-  def scan(self, qpos: wp.array, mask: wp.array, counter: wp.array) -> None:
-    cfg, L = self.cfg, self.layouts
-    if L.grid is not None:
-      g = L.grid
-      wp.launch(
-        _scan_pool_grid,
-        dim=(self.nworld, cfg.n_beams),
-        inputs=[
-          L._slot_kind,
-          wp.vec2(*g.origin),
-          g.cell,
-          g.dims[0],
-          g.dims[1],
-          L._cell_count,
-          L._cell_items,
-          self.angle_table,
-          self.mount,
-          self.qadr,
-          cfg.noise_sd,
-          cfg.resolution,
-          cfg.min_range,
-          cfg.max_range,
-          self.seed,
-          L._layout,
-          L.rec,
-          qpos,
-          mask,
-          counter,
-        ],
-        outputs=[self.true_dist, self.ranges],
-        device=self.device,
-      )
-      wp.launch(_min_range, dim=self.nworld, inputs=[cfg.n_beams, self.ranges, mask], outputs=[self.min_range], device=self.device)
-      return
-    wp.launch(
-      _scan_pool,
-      dim=(self.nworld, cfg.n_beams),
-      inputs=[
-        L.group_start,
-        L.group_kind,
-        self.angle_table,
-        self.mount,
-        self.qadr,
-        cfg.noise_sd,
-        cfg.resolution,
-        cfg.min_range,
-        cfg.max_range,
-        self.seed,
-        L.rec,
-        L.count,
-        qpos,
-        mask,
-        counter,
-      ],
-      outputs=[self.true_dist, self.ranges],
-      device=self.device,
-    )
-    wp.launch(_min_range, dim=self.nworld, inputs=[cfg.n_beams, self.ranges, mask], outputs=[self.min_range], device=self.device)

@@ -5,8 +5,9 @@
 values uniformly from the ranges (integers: uniformly among lo..hi), from a counter-based stream
 per (seed, world, reset), so the draw never depends on other worlds. What they do:
 
-- ``lidar_noise_sd`` (m): the range noise sd replaces ``LidarConfig.noise_sd``; the reading is
-  re-made from the true distance (quantization and clamping as usual).
+- ``lidar_noise_sd`` (m): the range noise sd replaces ``LidarConfig.noise_sd`` (quantization and
+  clamping as usual). The lidar kernel reads these three from the per-world ``param`` table (its
+  sensor table) and draws from a noise stream of its own while any of them is randomized.
 - ``lidar_dropout``: per-beam probability that a beam returns nothing (reads ``max_range``: a
   dropout, i.e. a spurious max-range return).
 - ``lidar_outlier``: per-beam probability of a spurious short return, uniform in [min_range, reading].
@@ -33,7 +34,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 import warp as wp
 
-from aslam.lidar.lidar import hash_seed, lidar_reading
+from aslam.lidar.lidar import SENSOR_DROPOUT, SENSOR_NOISE, SENSOR_OUTLIER, hash_seed
 
 __all__ = ["RandomizationConfig", "Randomizer", "LIMITS"]
 
@@ -50,9 +51,12 @@ LIMITS: dict[str, tuple[float, float, bool]] = {
 }
 """field -> (smallest, largest valid value, integer)."""
 
-# columns of the per-world parameter table
+# columns of the per-world parameter table; the first three are the lidar's sensor table (aslam.lidar.lidar.SENSOR_*)
 P_NOISE, P_DROP, P_OUT, P_BEAMS, P_FOV, P_ODOM, P_SLIP, P_LAT, P_WHEEL = range(9)
 NPARAM = 9
+assert (P_NOISE, P_DROP, P_OUT) == (SENSOR_NOISE, SENSOR_DROPOUT, SENSOR_OUTLIER)
+LIDAR_SALT = 0x68E31DA4
+"""Mixed into the lidar's noise seed when the lidar is randomized (a stream of its own)."""
 
 
 @dataclass(frozen=True)
@@ -206,47 +210,6 @@ def _odometry_kernel(param_in: wp.array2d[float], odom_gt_in: wp.array2d[float],
     odom[w, j] = g * s + (odom[w, j] - g) * k
 
 
-@wp.kernel
-def _lidar_kernel(
-  # Model:
-  seed: int,
-  resolution: float,
-  rmin: float,
-  rmax: float,
-  # Data in:
-  param_in: wp.array2d[float],
-  true_in: wp.array2d[float],
-  mask_in: wp.array[int],
-  counter_in: wp.array[int],
-  # Data out:
-  ranges_out: wp.array2d[float],
-):
-  w, b = wp.tid()
-  if mask_in[w] == 0:
-    return
-  d = true_in[w, b]
-  nb = true_in.shape[1]
-  rng = wp.rand_init(hash_seed(seed ^ 0x68E31DA4, w), counter_in[w] * nb + b)
-  r = lidar_reading(d >= 0.0, d, rng, param_in[w, 0], resolution, rmin, rmax)
-  u = wp.randf(rng)
-  if u < param_in[w, 1]:
-    r = rmax
-  elif u < param_in[w, 1] + param_in[w, 2]:
-    r = rmin + wp.randf(rng) * (r - rmin)
-  ranges_out[w, b] = r
-
-
-@wp.kernel
-def _min_range(nbeam: int, ranges_in: wp.array2d[float], mask_in: wp.array[int], min_out: wp.array[float]):
-  w = wp.tid()
-  if mask_in[w] == 0:
-    return
-  m = ranges_in[w, 0]
-  for b in range(1, nbeam):
-    m = wp.min(m, ranges_in[w, b])
-  min_out[w] = m
-
-
 class Randomizer:
   """Per-world randomization state of a BatchSim: ``param`` (N, 9) the values drawn at the last reset
   (columns: noise sd, dropout, outlier, beams, fov, odometry noise factor, slip, latency, wheel limit)."""
@@ -281,6 +244,9 @@ class Randomizer:
       if lc.backend != "mesh":
         raise ValueError("RandomizationConfig.sensor_beams / sensor_fov need the lidar backend 'mesh' (or per-world layouts)")
       lidar.angle_table = self._table
+    if cfg.lidar:  # the lidar reads its noise sd, dropout and outlier probability from columns 0-2 of param
+      lidar.sensor = self.param
+      lidar.noise_seed = self.seed ^ LIDAR_SALT
     self._nominal_fov = float(lc.fov)
 
   def draw(self, mask: wp.array, counter: wp.array) -> None:
@@ -303,17 +269,3 @@ class Randomizer:
   def odometry(self, odom_gt: wp.array, odom: wp.array) -> None:
     if self.cfg.odometry:
       wp.launch(_odometry_kernel, dim=self.nworld, inputs=[self.param, odom_gt], outputs=[odom], device=self.device)
-
-  def scan(self, mask: wp.array, counter: wp.array) -> None:
-    """Re-makes the readings of the masked worlds from the true distances (after the lidar's scan)."""
-    if not self.cfg.lidar:
-      return
-    lc, lid = self.sim_cfg.lidar, self.lidar
-    wp.launch(
-      _lidar_kernel,
-      dim=(self.nworld, lc.n_beams),
-      inputs=[self.seed, lc.resolution, lc.min_range, lc.max_range, self.param, lid.true_dist, mask, counter],
-      outputs=[lid.ranges],
-      device=self.device,
-    )
-    wp.launch(_min_range, dim=self.nworld, inputs=[lc.n_beams, lid.ranges, mask], outputs=[lid.min_range], device=self.device)

@@ -135,14 +135,13 @@ class BatchSim(GraphRunner):
         mjw.forward(self.m, self.d)
       if batch_sizes is not None:
         self.layouts = L.WorldLayouts(bank, cfg.layouts, *pool, self.m, self.d, n, self.device, seed=cfg.seed)
+      scene = None  # the lidar casts against the static scene of mjm
       if self.layouts is not None and cfg.lidar.backend == "mesh":
-        self.lidar = L.PoolLidar(cfg.lidar, self.layouts, n, self.robot.qpos_adr, self.robot.lidar_pos, self.device, seed=cfg.seed)
-      else:
-        if self.layouts is not None and cfg.lidar.mjwarp_bvh:
-          raise ValueError("per-world layouts: the mjwarp lidar backend needs mjwarp_bvh=False (its BVH holds one scene)")
-        self.lidar = Lidar(
-          cfg.lidar, self.mjm, n, self.robot.qpos_adr, self.robot.lidar_pos, self.robot.body_id, self.device, seed=cfg.seed, m=self.m, d=self.d
-        )
+        scene = self.layouts.lidar_scene(self.robot.lidar_pos[2])
+      elif self.layouts is not None and cfg.lidar.mjwarp_bvh:
+        raise ValueError("per-world layouts: the mjwarp lidar backend needs mjwarp_bvh=False (its BVH holds one scene)")
+      r = self.robot
+      self.lidar = Lidar(cfg.lidar, self.mjm, n, r.qpos_adr, r.lidar_pos, r.body_id, self.device, seed=cfg.seed, m=self.m, d=self.d, scene=scene)
       self.randomizer = Randomizer(cfg.randomize, cfg, self.lidar, n, self.device, cfg.seed) if cfg.randomize.enabled else None
       """Per-world domain randomization (aslam.sim.randomize), None when off."""
     self._views()
@@ -238,8 +237,6 @@ class BatchSim(GraphRunner):
   def _step_impl(self) -> None:
     self._step_physics()
     self.lidar.scan(self.d.qpos, self._ones, self._counter)
-    if self.randomizer is not None:
-      self.randomizer.scan(self._ones, self._counter)
 
   def _step_physics(self) -> None:
     """Command kernel, the physics substeps with contact checks, and the state read-out."""
@@ -310,8 +307,6 @@ class BatchSim(GraphRunner):
       ],
     )
     self.lidar.scan(d.qpos, self._reset_mask, self._counter)
-    if self.randomizer is not None:
-      self.randomizer.scan(self._reset_mask, self._counter)
 
   # --- public API ---------------------------------------------------------------------------
 

@@ -35,8 +35,6 @@ __all__ = [
   "pid_alive",
   "atomic_savefig",
   "staged_files",
-  "inside_package",
-  "output_beside",
   "one_line_text",
   "xml_comment_text",
 ]
@@ -161,29 +159,6 @@ def atomic_savefig(fig, path: str | Path, **kwargs) -> Path:
   with atomic_path(path) as tmp:
     fig.savefig(tmp, format=fmt, **kwargs)
   return path
-
-
-def inside_package(path: str | Path) -> bool:
-  """Whether ``path`` lies inside the installed aslam package or its assets (shipped files: never an output folder)."""
-  import aslam
-  from aslam.scenes.registry import assets_dir
-
-  p = Path(path).resolve()
-  roots = [Path(aslam.__file__).resolve().parent, assets_dir().resolve()]
-  return any(p == r or r in p.parents for r in roots)
-
-
-def output_beside(source: str | Path, name: str, fallback: str | Path) -> Path:
-  """Default output path: ``name`` beside the file ``source`` (e.g. a checkpoint in a user's run
-  folder), or ``fallback`` when ``source`` is a shipped file inside the package or its folder is not writable."""
-  folder = Path(source).parent
-  if not inside_package(folder):
-    try:
-      check_writable(folder)
-      return folder / name
-    except UserError:
-      pass
-  return Path(fallback)
 
 
 def one_line_text(text: str) -> str:

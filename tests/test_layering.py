@@ -1,8 +1,9 @@
-"""The stages import downwards only (README's data path), and no module imports another's private name.
+"""The stages import downwards only (README's data path), with no cycle, and no module imports another's private name.
 
 Every ``import aslam.X`` / ``from aslam.X import ...`` in aslam/ (at any depth, function-level imports
-included, ``if TYPE_CHECKING:`` blocks left out) is an edge between two units (a subpackage or a
-top-level module); a unit may import units of its own level or below.
+included, ``if TYPE_CHECKING:`` blocks left out; ``test_the_checker_sees_imports_inside_functions``
+proves it on a synthetic module) is an edge between two units (a subpackage or a top-level module); a
+unit may import units of its own level or below, and the edges make no circle.
 """
 
 from __future__ import annotations
@@ -13,7 +14,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1] / "aslam"
 
 LEVELS = [
-  {"warp_util", "se2", "safety", "scenes", "usd"},
+  {"warp_util", "se2", "safety"},
+  {"scenes", "usd"},
   {"lidar"},
   {"sim"},
   {"slam", "uncertainty", "reward"},
@@ -45,26 +47,44 @@ def _type_checking_lines(tree: ast.AST) -> set[int]:
   return lines
 
 
+def imports_in(source: str, src: str):
+  """(src, imported module, names, line) for every aslam import in ``source``, the code of unit ``src``:
+  module-level, in functions and methods at any depth, in try/if blocks; not ``if TYPE_CHECKING:``."""
+  tree = ast.parse(source)
+  skip = _type_checking_lines(tree)
+  for node in ast.walk(tree):
+    if getattr(node, "lineno", None) in skip:
+      continue
+    if isinstance(node, ast.ImportFrom) and node.module and node.level == 0 and node.module.split(".")[0] == "aslam":
+      if node.module == "aslam":
+        for a in node.names:
+          yield src, f"aslam.{a.name}", [], node.lineno
+      else:
+        yield src, node.module, [a.name for a in node.names], node.lineno
+    elif isinstance(node, ast.Import):
+      for a in node.names:
+        if a.name.startswith("aslam."):
+          yield src, a.name, [], node.lineno
+
+
 def _imports():
   """(importing unit, imported module, names, file, line) for every aslam import in aslam/."""
   for path in sorted(ROOT.rglob("*.py")):
     rel = path.relative_to(ROOT.parent).with_suffix("")
     src = _unit(".".join(rel.parts)) if rel.parts[-1] != "__init__" or len(rel.parts) > 2 else "__init__"
-    tree = ast.parse(path.read_text())
-    skip = _type_checking_lines(tree)
-    for node in ast.walk(tree):
-      if getattr(node, "lineno", None) in skip:
-        continue
-      if isinstance(node, ast.ImportFrom) and node.module and node.level == 0 and node.module.split(".")[0] == "aslam":
-        if node.module == "aslam":
-          for a in node.names:
-            yield src, f"aslam.{a.name}", [], path, node.lineno
-        else:
-          yield src, node.module, [a.name for a in node.names], path, node.lineno
-      elif isinstance(node, ast.Import):
-        for a in node.names:
-          if a.name.startswith("aslam."):
-            yield src, a.name, [], path, node.lineno
+    for unit, module, names, line in imports_in(path.read_text(), src):
+      yield unit, module, names, path, line
+
+
+def upward(imports) -> list[str]:
+  """'where: src (level) imports module (level)' for each import of ``imports`` (as from ``_imports``) that
+  runs to a higher level and is not in KNOWN_UPWARD."""
+  bad = []
+  for src, module, _, path, line in imports:
+    dst = _unit(module)
+    if dst != src and LEVEL[dst] > LEVEL[src] and (src, dst) not in KNOWN_UPWARD:
+      bad.append(f"{path}:{line}: {src} (level {LEVEL[src]}) imports {module} (level {LEVEL[dst]})")
+  return bad
 
 
 def test_every_unit_has_a_level():
@@ -73,12 +93,62 @@ def test_every_unit_has_a_level():
 
 
 def test_no_import_from_a_lower_stage_to_a_higher_one():
-  bad = []
-  for src, module, _, path, line in _imports():
-    dst = _unit(module)
-    if dst != src and LEVEL[dst] > LEVEL[src] and (src, dst) not in KNOWN_UPWARD:
-      bad.append(f"{path.relative_to(ROOT.parent)}:{line}: {src} (level {LEVEL[src]}) imports {module} (level {LEVEL[dst]})")
+  bad = upward((src, m, n, path.relative_to(ROOT.parent), line) for src, m, n, path, line in _imports())
   assert not bad, "upward imports:\n" + "\n".join(bad)
+
+
+def test_the_checker_sees_imports_inside_functions():
+  """A synthetic lidar module: the upward imports inside a function, a method and a try block are caught,
+  the one under ``if TYPE_CHECKING:`` is not, and downward ones pass."""
+  source = """
+from typing import TYPE_CHECKING
+
+import aslam.warp_util
+from aslam.scenes.registry import assets_dir
+
+if TYPE_CHECKING:
+  from aslam.env import ActiveSlamEnv
+
+
+def scan():
+  from aslam.sim import BatchSim
+
+
+class Lidar:
+  def reset(self):
+    try:
+      import aslam.env.config
+    except ImportError:
+      pass
+    def inner():
+      from aslam import rl
+"""
+  found = list(imports_in(source, "lidar"))
+  bad = upward((src, m, n, "lidar/synthetic.py", line) for src, m, n, line in found)
+  assert [b.split(": ", 1)[0] for b in bad] == ["lidar/synthetic.py:12", "lidar/synthetic.py:18", "lidar/synthetic.py:22"], bad
+  assert "imports aslam.sim (level 3)" in bad[0] and "aslam.env.config" in bad[1] and "aslam.rl" in bad[2]
+  assert {m for _, m, _, _ in found} == {"aslam.warp_util", "aslam.scenes.registry", "aslam.sim", "aslam.env.config", "aslam.rl"}
+
+
+def test_no_import_cycle_between_units():
+  """The units' import graph has no circle, however long (same-level units included)."""
+  graph: dict[str, set[str]] = {}
+  for src, module, _, _, _ in _imports():
+    if _unit(module) != src:
+      graph.setdefault(src, set()).add(_unit(module))
+  state: dict[str, int] = {}
+
+  def visit(u: str, trail: list[str]) -> None:
+    state[u] = 1
+    for v in sorted(graph.get(u, ())):
+      assert state.get(v) != 1, "import cycle: " + " -> ".join([*trail, u, v])
+      if v not in state:
+        visit(v, [*trail, u])
+    state[u] = 2
+
+  for u in sorted(graph):
+    if u not in state:
+      visit(u, [])
 
 
 def test_known_upward_edges_still_exist():

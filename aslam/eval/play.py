@@ -23,7 +23,7 @@ import torch
 from aslam.env import ActiveSlamEnv
 from aslam.metrics import rmse
 from aslam.rl.export import load_policy
-from aslam.rl.runner import find_checkpoint
+from aslam.rl.runner import find_checkpoint, output_beside
 from aslam.sim.clearance import obstacle_segments
 
 __all__ = ["play", "plot_rollout"]
@@ -177,7 +177,7 @@ def play(
       truth, SLAM pose with covariance, map; docs/ros2.md).
     live: serve the rollout live to Foxglove on ws://127.0.0.1:8765 (needs foxglove-sdk).
   """
-  from aslam.safety import check_writable, output_beside, require_int
+  from aslam.safety import check_writable, require_int
   from aslam.warp_util import default_device
 
   require_int("--steps", steps)

@@ -29,7 +29,7 @@ from tensordict import TensorDict
 from aslam.env.config import ActionConfig
 from aslam.rl.checkpoint import CheckpointError, load_checkpoint
 from aslam.rl.config import TrainConfig, from_dict, rsl_rl_cfg
-from aslam.rl.runner import find_checkpoint
+from aslam.rl.runner import find_checkpoint, output_beside
 
 __all__ = ["ExportedActor", "load_policy", "export"]
 
@@ -125,7 +125,7 @@ def export(
   Ctrl-C or SIGTERM leaves the previous export as it was; temporaries of a SIGKILLed export are
   removed by the next one.
   """
-  from aslam.safety import check_writable, clean_stale_tmp, output_beside, require, staged_files
+  from aslam.safety import check_writable, clean_stale_tmp, require, staged_files
 
   require(onnx or torchscript or slim, "nothing to export: --no-onnx, --no-torchscript and --no-slim together leave only policy.json")
   require(7 <= opset <= 23, f"--opset must be an ONNX opset between 7 and 23, got {opset}")

@@ -24,7 +24,9 @@ from pathlib import Path
 import torch
 from rsl_rl.runners import OnPolicyRunner
 
-__all__ = ["AslamRunner", "atomic_torch_save", "find_checkpoint", "checkpoint_iteration", "shipped_policies"]
+from aslam.safety import UserError, check_writable
+
+__all__ = ["AslamRunner", "atomic_torch_save", "find_checkpoint", "checkpoint_iteration", "shipped_policies", "inside_package", "output_beside"]
 
 _CKPT = re.compile(r"^model_(\d+)\.pt$")
 
@@ -49,6 +51,28 @@ def shipped_policies() -> dict[str, Path]:
 
   folder = assets_dir() / "policies"
   return {p.stem: p for p in sorted(folder.glob("*.pt"))} if folder.is_dir() else {}
+
+
+def inside_package(path: str | Path) -> bool:
+  """Whether ``path`` lies inside the installed aslam package or its assets (shipped files: never an output folder)."""
+  from aslam.scenes.registry import assets_dir
+
+  p = Path(path).resolve()
+  roots = [Path(__file__).resolve().parents[1], assets_dir().resolve()]
+  return any(p == r or r in p.parents for r in roots)
+
+
+def output_beside(source: str | Path, name: str, fallback: str | Path) -> Path:
+  """Default output path: ``name`` beside the file ``source`` (e.g. a checkpoint in a user's run
+  folder), or ``fallback`` when ``source`` is a shipped file inside the package or its folder is not writable."""
+  folder = Path(source).parent
+  if not inside_package(folder):
+    try:
+      check_writable(folder)
+      return folder / name
+    except UserError:
+      pass
+  return Path(fallback)
 
 
 def find_checkpoint(spec: str, log_root: str | Path = "runs") -> Path:

@@ -5,12 +5,15 @@ are checked with MuJoCo's own collision detection on the CPU, with the robot's c
 geoms inflated by ``margin``: a candidate is kept only when no contact is found, i.e. every
 obstacle is at least ``margin`` away from the robot's footprint (confirmed with
 ``mj_geomDistance`` for the nearby obstacles, as the margin test alone misses some corner
-near misses). Sampling at reset picks kept candidates on the device (no host round trip).
+near misses). Sampling at reset picks kept candidates on the device (no host round trip). The candidates of a
+model are remembered per process (keyed by the compiled model's bytes and the arguments), so
+building another simulator of the same scene does not sample them again.
 """
 
 from __future__ import annotations
 
 import copy
+import hashlib
 import warnings
 
 import mujoco
@@ -78,6 +81,17 @@ def _clear(model, data, robot_geoms: list[int], reach: float, static: np.ndarray
   return True
 
 
+_CACHE: dict[tuple, np.ndarray] = {}
+_CACHE_SIZE = 32
+
+
+def _model_digest(model: mujoco.MjModel) -> str:
+  """A digest of the compiled model (its MJB bytes)."""
+  buf = np.empty(mujoco.mj_sizeModel(model), dtype=np.uint8)
+  mujoco.mj_saveModel(model, None, buf)
+  return hashlib.blake2b(buf.data, digest_size=20).hexdigest()
+
+
 def spawn_candidates(
   model: mujoco.MjModel,
   robot: RobotIndex,
@@ -86,10 +100,29 @@ def spawn_candidates(
   seed: int = 0,
   max_tries: int = 200,
 ) -> np.ndarray:
-  """``count`` collision-free poses (x, y, yaw) as a float64 array of shape (count, 3).
+  """``count`` collision-free poses (x, y, yaw) as a float64 array of shape (count, 3) (a fresh copy of
+  the remembered ones when this model was sampled with these arguments before in this process).
 
   Raises SpawnError if fewer than ``count`` are found within ``max_tries * count`` draws.
   """
+  key = (
+    _model_digest(model),
+    robot.body_id,
+    tuple(robot.collision_geoms),
+    tuple(robot.qpos_adr),
+    int(count),
+    float(margin),
+    int(seed),
+    int(max_tries),
+  )
+  if key not in _CACHE:
+    if len(_CACHE) >= _CACHE_SIZE:
+      _CACHE.pop(next(iter(_CACHE)))
+    _CACHE[key] = _sample(model, robot, count, margin, seed, max_tries)
+  return _CACHE[key].copy()
+
+
+def _sample(model: mujoco.MjModel, robot: RobotIndex, count: int, margin: float, seed: int, max_tries: int) -> np.ndarray:
   regions = spawn_regions(model)
   if len(regions) == 0:
     warnings.warn("scene has no 'spawn*' box sites: spawning anywhere within the obstacles' extent", stacklevel=2)
@@ -117,24 +150,30 @@ def spawn_candidates(
   reach = float(np.max(np.linalg.norm(m.geom_pos[robot_geoms, :2], axis=1) + m.geom_rbound[robot_geoms])) + margin
   fromto = np.zeros(6)
   rng = np.random.default_rng(seed)
+  # the draws of rng.choice(len(regions), p=area / area.sum()) and three rng.uniform per try, made in
+  # batches: the same stream of doubles, so the same poses as drawing them one by one
+  cdf = (area / area.sum()).cumsum()
+  cdf /= cdf[-1]
   out = np.zeros((count, 3))
   n, tries = 0, 0
   qx, qy, qt = robot.qpos_adr
   while n < count:
-    if tries >= max_tries * count:
-      raise SpawnError(
-        f"found only {n} of {count} spawn poses with {margin} m clearance after {tries} draws in the spawn regions "
-        f"{np.round(regions, 3).tolist()}: they lie inside obstacles or the robot touches something everywhere there; "
-        "put 'spawn*' box sites over free floor, or lower --spawn-margin"
-      )
-    k = rng.choice(len(regions), p=area / area.sum())
-    r = regions[k]
-    pose = (rng.uniform(r[0], r[2]), rng.uniform(r[1], r[3]), rng.uniform(-np.pi, np.pi))
-    tries += 1
-    d.qpos[qx], d.qpos[qy], d.qpos[qt] = pose
-    mujoco.mj_kinematics(m, d)
-    mujoco.mj_collision(m, d)
-    if d.ncon == 0 and _clear(m, d, robot_geoms.tolist(), reach, static, slo, shi, margin, fromto):
-      out[n] = pose
-      n += 1
+    for u in rng.random((256, 4)):
+      if tries >= max_tries * count:
+        raise SpawnError(
+          f"found only {n} of {count} spawn poses with {margin} m clearance after {tries} draws in the spawn regions "
+          f"{np.round(regions, 3).tolist()}: they lie inside obstacles or the robot touches something everywhere there; "
+          "put 'spawn*' box sites over free floor, or lower --spawn-margin"
+        )
+      r = regions[int(cdf.searchsorted(u[0], side="right"))]
+      pose = (r[0] + (r[2] - r[0]) * u[1], r[1] + (r[3] - r[1]) * u[2], -np.pi + 2 * np.pi * u[3])
+      tries += 1
+      d.qpos[qx], d.qpos[qy], d.qpos[qt] = pose
+      mujoco.mj_kinematics(m, d)
+      mujoco.mj_collision(m, d)
+      if d.ncon == 0 and _clear(m, d, robot_geoms.tolist(), reach, static, slo, shi, margin, fromto):
+        out[n] = pose
+        n += 1
+        if n == count:
+          break
   return out

@@ -20,12 +20,17 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(VENV)/bin/aslam demo --out results/demo
 
+# Tests run in $(JOBS) pytest-xdist workers, one test file per worker at a time (--dist loadfile: a file's
+# module-scoped simulators are built once); Warp's kernel cache is safe to share between them. JOBS=0: serial.
+JOBS ?= 2
+XDIST := $(if $(filter 0,$(JOBS)),,-n $(JOBS) --dist loadfile)
+
 test: $(STAMP)
-	$(PY) -m pytest -q tests
+	$(PY) -m pytest -q $(XDIST) --durations=15 tests
 
 # the inner loop: everything but the tests marked slow (pyproject.toml [tool.pytest.ini_options] markers)
 test-fast: $(STAMP)
-	$(PY) -m pytest -q -m "not slow" tests
+	$(PY) -m pytest -q $(XDIST) -m "not slow" tests
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check aslam tools tests

@@ -56,11 +56,11 @@ def test_compare_refuses_bad_files(tmp_path: Path):
 
 @pytest.mark.slow
 def test_bench_all_on_the_cpu_writes_what_compare_reads(tmp_path: Path, capsys):
-  """`aslam bench --what all --sizes 8` (one variant each, one replay) on the CPU, then --compare against itself."""
+  """`aslam bench --what all --sizes 2` (one variant each, one replay) on the CPU, then --compare against itself."""
   from aslam.cli import main
 
   out = tmp_path / "all.json"
-  args = ["bench", "--what", "all", "--sizes", "8", "--device", "cpu", "--reps", "1", "--repeats", "1", "--out", str(out)]
+  args = ["bench", "--what", "all", "--sizes", "2", "--device", "cpu", "--reps", "1", "--repeats", "1", "--out", str(out)]
   main(
     [
       *args,

@@ -218,6 +218,10 @@ def _main(argv: list[str]) -> None:
   a = ap.parse_args(argv)
   if a.n < 1 or a.steps_per_env < 1 or a.reps < 1:
     raise SystemExit("n, --steps-per-env and --reps must be >= 1")
+  if a.scene.split(":")[0] != "procedural":  # a bad scene fails here, before the simulator's imports
+    from aslam.scenes.registry import resolve_scene
+
+    resolve_scene(a.scene)
   res = measure_one(a.n, a.scene, a.device, a.steps_per_env, a.reps, fast=not a.no_fast)
   print("SCALING " + json.dumps(res), flush=True)
 

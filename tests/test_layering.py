@@ -9,6 +9,7 @@ unit may import units of its own level or below, and the edges make no circle.
 from __future__ import annotations
 
 import ast
+import functools
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1] / "aslam"
@@ -67,13 +68,15 @@ def imports_in(source: str, src: str):
           yield src, a.name, [], node.lineno
 
 
-def _imports():
-  """(importing unit, imported module, names, file, line) for every aslam import in aslam/."""
+@functools.cache
+def _imports() -> tuple[tuple[str, str, list[str], Path, int], ...]:
+  """(importing unit, imported module, names, file, line) for every aslam import in aslam/ (parsed once)."""
+  out = []
   for path in sorted(ROOT.rglob("*.py")):
     rel = path.relative_to(ROOT.parent).with_suffix("")
     src = _unit(".".join(rel.parts)) if rel.parts[-1] != "__init__" or len(rel.parts) > 2 else "__init__"
-    for unit, module, names, line in imports_in(path.read_text(), src):
-      yield unit, module, names, path, line
+    out += [(unit, module, names, path, line) for unit, module, names, line in imports_in(path.read_text(), src)]
+  return tuple(out)
 
 
 def upward(imports) -> list[str]:

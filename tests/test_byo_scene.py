@@ -74,6 +74,7 @@ def test_floor_is_ground_and_walls_are_obstacles(byo: Path):
     assert model.geom_contype[g] == 1 and model.geom_conaffinity[g] == 1  # as written
 
 
+@pytest.mark.slow
 def test_sim_spawns_inside_and_counts_only_obstacle_contacts(byo: Path):
   from aslam.sim import BatchSim, SimConfig
 

@@ -50,6 +50,7 @@ def test_demo_policy_sees_the_envs_observation_and_writes_the_comparison(tmp_pat
   assert "env1_uncertainty" in out and "frontier" in out and "explored" in out and "ATE" in out
 
 
+@pytest.mark.slow
 def test_demo_starts_both_agents_from_the_same_pose(tmp_path, monkeypatch):
   import aslam.eval.run as R
 

@@ -164,6 +164,7 @@ def test_time_out(sim):
   assert stats["return/explore"] == 0.0 and stats["return"] < 0
 
 
+@pytest.mark.slow
 def test_start_from_sim_reproduces_a_bare_sim_rollout():
   """start_from_sim: the env adopts the sim's poses without a reset, so the same agent gives the very
   same trajectory and noise as driving the bare sim (what the validation rollouts rely on)."""

@@ -282,6 +282,7 @@ def test_frontier_explores_env2():
   assert (res.cells > 100).all()
 
 
+@pytest.mark.slow
 def test_policy_agent_from_a_checkpoint(tmp_path):
   from rsl_rl.utils import resolve_class
   from tensordict import TensorDict
@@ -367,6 +368,7 @@ def test_cli_writes_table_metrics_and_figures(tmp_path, monkeypatch, capsys):
     _png_has_content(out / name)
 
 
+@pytest.mark.slow
 def test_figures_contain_data(tmp_path):
   from aslam.eval.figures import plot_coverage, plot_error_u, plot_maps, plot_training, training_scalars
 

@@ -35,6 +35,7 @@ def test_per_world_rasters_embed_each_layouts_own_raster(tmp_path):
   assert float(ex[0]) == pytest.approx(1.0) and float(ex[1]) < 0.9
 
 
+@pytest.mark.slow
 def test_eval_cli_on_procedural_test_layouts(tmp_path):
   from aslam.cli import main
 

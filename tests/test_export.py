@@ -43,6 +43,7 @@ def _observations(steps: int, batch: int, dim: int) -> torch.Tensor:
   return torch.cat([ranges, rest], dim=-1)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("variant", ["uncertainty", "exploratory"])
 def test_onnx_and_torchscript_match_torch_over_50_steps(tmp_path: Path, variant: str):
   ck = _checkpoint(tmp_path / "model_1.pt", variant)

@@ -194,6 +194,7 @@ def test_keyframe_output_is_the_newest_marginal(lap):
 # --- loop closure --------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_loop_closure_reduces_newest_covariance(lap, runs):
   """Returning to the start region closes a loop: the newest pose's covariance drops at the
   closure and ends far below the same run without loop closure; every accepted closure

@@ -140,6 +140,7 @@ def test_lidar_analytic_two_layouts_side_by_side(simple_file):
   assert np.abs(sim.true_dist.numpy()[0] - sim.true_dist.numpy()[1]).max() > 0.5
 
 
+@pytest.mark.slow
 def test_physics_per_world(simple_file):
   sim = _simple_sim(simple_file)
   # facing +x at x = 0.55: world 1 has the box face at x = 1 ahead, world 0 open space to x = 2.8
@@ -224,6 +225,7 @@ def test_reset_redraws_only_reset_worlds(bank_sim):
   assert changed[[1, 4]].all() and not changed[[0, 2, 3, 5]].any()
 
 
+@pytest.mark.slow
 def test_same_seed_same_layouts(bank_sim):
   cfg = bank_sim.cfg
   other = BatchSim(cfg)
@@ -358,6 +360,7 @@ def test_mjwarp_sees_the_column_and_triangle_where_the_pool_lidar_does(simple_fi
   assert hits >= 5
 
 
+@pytest.mark.slow
 def test_robot_stops_at_a_triangle_of_its_own_world(simple_file):
   sim = _simple_sim(simple_file)
   sim.reset(torch.arange(2), torch.tensor([[-0.8, 0.4, math.pi / 2], [-0.8, 0.4, math.pi / 2]]))
@@ -369,6 +372,7 @@ def test_robot_stops_at_a_triangle_of_its_own_world(simple_file):
   assert 0.9 < float(sim.pose[1, 1]) < 1.1 and float(sim.pose[0, 1]) > 1.2  # stopped at the edge y = 1.1
 
 
+@pytest.mark.slow
 def test_grid_lidar_reads_the_same_as_the_brute_force_lidar():
   kw = dict(scene="procedural:train:12", num_envs=6, device="cpu", seed=5)
   a = BatchSim(SimConfig(**kw, layouts=LayoutPoolConfig(spawn_per_layout=16)))

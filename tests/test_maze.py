@@ -495,6 +495,7 @@ def test_overlapping_rects_warn(tmp_path):
     load_layouts(path)
 
 
+@pytest.mark.slow
 def test_large_rough_arena_is_fast_and_bounded(tmp_path):
   """The bump test uses a spatial hash: a 40 m arena with 150 rects and 5 cm bumps (~6,400 of
   them; quadratic tests took ~20 s) takes a few seconds; a 1 mm bump length is refused by size."""

@@ -117,6 +117,7 @@ def test_corridor_widths_follow_difficulty():
     assert lo - 0.05 <= mode <= hi + 0.05, (d, mode)
 
 
+@pytest.mark.slow
 def test_schema_round_trip_and_mjcf(tmp_path):
   specs = heldout_specs(6)
   path = tmp_path / "layouts.json"

@@ -106,6 +106,7 @@ def test_missing_checkpoint_is_a_clear_error_and_writes_nothing(tmp_path: Path):
   assert not root.exists()
 
 
+@pytest.mark.slow
 def test_benchmark_hook_reports_stages():
   cfg = train_config(num_envs=4, device="cpu", slam="toy", steps_per_env=4, ppo=PPOConfig(num_mini_batches=2, num_learning_epochs=1))
   r = benchmark_throughput(cfg, iterations=1, warmup=1)

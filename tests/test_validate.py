@@ -107,6 +107,7 @@ def test_recorded_env1_windows_match_gtsam_marginals(env1):
 # --- wrong conventions fail -----------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_wrong_conventions_fail_the_comparison(env1):
   """Plain (x, y, theta) differences (a world-frame vector parametrization) and a world-frame
   covariance reported as body-frame both miss by far more than 1e-4, while the right
@@ -190,6 +191,7 @@ def test_fixed_lag_difference_is_the_linearization_policy(env1):
     assert FL.compare(seq, FL.replay(seq, smoother="relinearized"))["cov_rel"].max() <= S.COV_TOL
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", [CONV, CALIB])
 def test_fixed_lag_check_detects_a_window_that_forgets(env1, name):
   """The comparison fails for a deliberately wrong fixed-lag window that drops old poses with a
@@ -202,6 +204,7 @@ def test_fixed_lag_check_detects_a_window_that_forgets(env1, name):
   assert rel_oldest[2 * seq.window :].min() > 10 * S.FIXED_LAG_TOL
 
 
+@pytest.mark.slow
 def test_sequence_reconstruction_checks_consistency(env1):
   """Tampering with an older factor of one export is detected."""
   tr = env1.traces[CONV]
@@ -236,6 +239,7 @@ def test_nees_of_sampled_errors_is_three():
   assert abs(v_world.mean() - 3.0) > 1.0
 
 
+@pytest.mark.slow
 def test_nees_on_env1_is_finite(env1):
   """NEES of the Warp estimate against the ground truth: finite, and far below 3 with the paper's
   conservative noise models (odometry sd ~70x the simulator's, scan sd >= 0.1 m)."""

@@ -48,6 +48,7 @@ __all__ = [
   "WorldPrimitiveGrid",
   "RayDistances",
   "scan_kernel",
+  "SCAN_KERNELS",
   "min_range_kernel",
   "SENSOR_NOISE",
   "SENSOR_DROPOUT",
@@ -319,8 +320,17 @@ def scan_kernel(
   ranges_out[w, b] = r
 
 
-for _kind in (SharedMesh, WorldPrimitives, WorldPrimitiveGrid, RayDistances):
-  wp.overload(scan_kernel, {"scene": _kind})
+SCAN_KERNELS = {kind: wp.overload(scan_kernel, {"scene": kind}) for kind in (SharedMesh, WorldPrimitives, WorldPrimitiveGrid, RayDistances)}
+"""The overload of ``scan_kernel`` for each kind of scene, launched directly (a launch of the generic kernel
+infers the argument types every time: about 0.1 ms of Python per scan on the CPU)."""
+
+
+def scan_kernel_for(scene) -> wp.Kernel:
+  """The overload of ``scan_kernel`` for a scene instance."""
+  for kind, kernel in SCAN_KERNELS.items():
+    if isinstance(scene, kind.instance_type):
+      return kernel
+  raise TypeError(f"the lidar casts against {', '.join(k.key for k in SCAN_KERNELS)}, not {type(scene).__name__}")
 
 
 @wp.kernel
@@ -423,6 +433,7 @@ class Lidar:
       self._rays = _MjwarpRays(cfg, mjm, nworld, robot_body, device, m, d)
       self.scene = RayDistances()
       self.scene.dist = self._rays.dist
+    self._scan_kernel = scan_kernel_for(self.scene)
 
   def scan(self, qpos: wp.array, mask: wp.array, counter: wp.array) -> None:
     """Scans the worlds whose ``mask`` is nonzero from the robot pose in ``qpos``."""
@@ -430,7 +441,7 @@ class Lidar:
     if self._rays is not None:
       self._rays.cast(self.angles, self.mount, self.qadr, qpos)
     wp.launch(
-      scan_kernel,
+      self._scan_kernel,
       dim=(self.nworld, cfg.n_beams),
       inputs=[
         self.scene,

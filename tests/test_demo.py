@@ -66,6 +66,7 @@ def test_demo_policy_sees_the_envs_observation_and_writes_the_comparison(tmp_pat
   assert "env1_uncertainty" in out and "frontier" in out and "explored" in out and "ATE" in out
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("separate", [False, True], ids=["one_env", "env_each"])
 def test_demo_starts_both_agents_from_the_same_pose(tmp_path, plotted, separate, capsys):
   demo(out=tmp_path, steps=5, num_envs=2, device="cpu", baseline="wander", map_policy="none", separate=separate)

@@ -24,7 +24,7 @@ import torch
 from aslam.env import ActiveSlamEnv
 from aslam.metrics import rmse
 from aslam.rl.export import load_policy
-from aslam.rl.runner import find_checkpoint
+from aslam.rl.runner import find_checkpoint, output_beside
 from aslam.sim.clearance import obstacle_segments
 
 __all__ = ["play", "plot_rollout"]
@@ -190,7 +190,7 @@ def play(
     live: serve the rollout live to Foxglove on ws://127.0.0.1:<live_port> (needs foxglove-sdk).
     live_port: the live view's TCP port on 127.0.0.1 (0: any free one).
   """
-  from aslam.safety import check_writable, output_beside, require, require_int
+  from aslam.safety import check_writable, require, require_int
   from aslam.warp_util import default_device
 
   require_int("--steps", steps)

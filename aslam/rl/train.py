@@ -84,7 +84,8 @@ def _write_json(path: Path, data: dict) -> None:
 
 def train(cfg: Annotated[TrainConfig, tyro.conf.arg(name="")]) -> Path | None:
   """Train an Active-SLAM policy (PPO + GRU, rsl-rl). Returns the run folder (None with --bench)."""
-  from aslam.safety import UserError, check_writable, clean_stale_tmp, inside_package, require_int
+  from aslam.rl.runner import inside_package
+  from aslam.safety import UserError, check_writable, clean_stale_tmp, require_int
 
   require_int("--bench", cfg.bench, minimum=0)
   ckpt = find_checkpoint(cfg.resume, cfg.run.log_root) if cfg.resume else None  # fails before anything is written

@@ -13,7 +13,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1] / "aslam"
 
 LEVELS = [
-  {"warp_util", "se2", "safety", "scenes", "usd"},
+  {"warp_util", "se2", "safety", "scenes", "usd", "gridplan"},
   {"lidar"},
   {"sim"},
   {"slam", "uncertainty", "reward"},

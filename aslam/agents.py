@@ -21,15 +21,15 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Protocol
+from typing import TYPE_CHECKING, Literal, Protocol
 
 import numpy as np
 import torch
 import torch.nn.functional as F
-import warp as wp
 from scipy import ndimage
 
 from aslam.env.config import EnvConfig, action_to_command
+from aslam.gridplan import GridPlanner, descend, mark_disk, wavefront, wavefront_reference
 from aslam.slam import MapBackend
 
 if TYPE_CHECKING:
@@ -213,7 +213,7 @@ class FrontierConfig:
   utility_cap: float = 2.0
   """Largest cluster length (m) that counts as utility."""
   replan_every: int = 10
-  """Steps between plans (also replans when the goal is reached)."""
+  """Steps between a world's plans (it also replans when its goal is reached or given up)."""
   goal_radius: float = 0.4
   """A goal within this distance of the robot counts as reached (the lidar sees a frontier from there;
   it cannot map closer than its 0.1 m minimum range); frontier cells this close are not goals."""
@@ -242,173 +242,14 @@ class FrontierConfig:
   the plan nearby, after which the robot stops for good."""
   downsample: int = 1
   """Plan on a grid coarser than the SLAM's by this factor (1 = the SLAM grid)."""
-
-
-_NB = [(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)]
-_NB_LEN = [math.sqrt(dy * dy + dx * dx) for dy, dx in _NB]
-
-
-def wavefront_reference(src: torch.Tensor, cost: torch.Tensor, max_iters: int | None = None, check_every: int = 16) -> torch.Tensor:
-  """Multi-source shortest path costs on an 8-connected grid, batched: (N, H, W) (torch reference of ``wavefront``).
-
-  ``src`` holds each source cell's initial value (+inf elsewhere), ``cost`` the cost of crossing one cell
-  straight (+inf: not traversable; a diagonal move costs sqrt(2) times as much). Bellman-Ford relaxation
-  d(x) = min(d(x), min_n d(n) + |x n| cost(x)) until nothing changes (checked every ``check_every``
-  sweeps) or ``max_iters`` sweeps.
-  """
-  n, h, w = src.shape
-  d = torch.where(torch.isfinite(cost), src, torch.full_like(src, math.inf))
-  iters = max_iters if max_iters is not None else 2 * (h + w)
-  lens = [c * cost for c in (1.0, math.sqrt(2.0))]
-  for it in range(iters):
-    p = F.pad(d, (1, 1, 1, 1), value=math.inf)
-    best = d
-    for (dy, dx), ln in zip(_NB, _NB_LEN):
-      nb = p[:, 1 + dy : 1 + dy + h, 1 + dx : 1 + dx + w]
-      best = torch.minimum(best, nb + lens[0 if ln == 1.0 else 1])
-    if (it + 1) % check_every == 0 and torch.equal(best, d):
-      return best
-    d = best
-  return d
-
-
-@wp.func
-def _best_neighbour(field: wp.array3d[float], e: int, i: int, j: int, h: int, w: int, c: float):
-  """The smallest field[n] + |step| c over the 8 neighbours n of (i, j) (field[n] alone where c is
-  not finite) and that neighbour's (row, column); (1e30, i, j) when there is none."""
-  best = wp.float32(1.0e30)
-  bi = i
-  bj = j
-  for dy in range(-1, 2):
-    for dx in range(-1, 2):
-      y = i + dy
-      x = j + dx
-      if (dy != 0 or dx != 0) and y >= 0 and y < h and x >= 0 and x < w:
-        ln = 1.0
-        if dy != 0 and dx != 0:
-          ln = 1.41421356
-        score = field[e, y, x] + ln * c
-        if not wp.isfinite(c):
-          score = field[e, y, x]
-        if score < best:
-          best = score
-          bi = y
-          bj = x
-  return best, bi, bj
-
-
-@wp.func
-def _relax(d: wp.array3d[float], cost: wp.array3d[float], e: int, i: int, j: int, h: int, w: int) -> int:
-  """d[e, i, j] = min over the 8 neighbours n of d[n] + |step| cost[e, i, j]; returns 1 if it fell."""
-  c = cost[e, i, j]
-  if not wp.isfinite(c):
-    return 0
-  old = d[e, i, j]
-  cand, bi, bj = _best_neighbour(d, e, i, j, h, w, c)
-  best = wp.min(old, cand)
-  if best < old - 1.0e-6:
-    d[e, i, j] = best
-    return 1
-  return 0
-
-
-@wp.kernel
-def _sweep_rows_kernel(cost: wp.array3d[float], d: wp.array3d[float], changed: wp.array[int]):
-  e, i = wp.tid()
-  h = d.shape[1]
-  w = d.shape[2]
-  n = wp.int32(0)
-  for j in range(w):
-    n += _relax(d, cost, e, i, j, h, w)
-  for k in range(w):
-    n += _relax(d, cost, e, i, w - 1 - k, h, w)
-  if n > 0:
-    changed[e] = 1
-
-
-@wp.kernel
-def _sweep_cols_kernel(cost: wp.array3d[float], d: wp.array3d[float], changed: wp.array[int]):
-  e, j = wp.tid()
-  h = d.shape[1]
-  w = d.shape[2]
-  n = wp.int32(0)
-  for i in range(h):
-    n += _relax(d, cost, e, i, j, h, w)
-  for k in range(h):
-    n += _relax(d, cost, e, h - 1 - k, j, h, w)
-  if n > 0:
-    changed[e] = 1
-
-
-@wp.kernel
-def _descend_kernel(field: wp.array3d[float], cost: wp.array3d[float], steps: int, start: wp.array2d[int], out: wp.array2d[int]):
-  """Follows the steepest descent of ``field`` (path cost included) for up to ``steps`` moves."""
-  e = wp.tid()
-  i = start[e, 0]
-  j = start[e, 1]
-  out[e, 0] = i
-  out[e, 1] = j
-  if i < 0:
-    return
-  h = field.shape[1]
-  w = field.shape[2]
-  for _ in range(steps):
-    here = field[e, i, j]
-    best, bi, bj = _best_neighbour(field, e, i, j, h, w, cost[e, i, j])
-    bv = field[e, bi, bj]
-    if not (bv < here - 1.0e-6):
-      break
-    i = bi
-    j = bj
-  out[e, 0] = i
-  out[e, 1] = j
-
-
-def _stream(device: torch.device):
-  return wp.stream_from_torch(torch.cuda.current_stream(device)) if device.type == "cuda" else None
-
-
-def wavefront(src: torch.Tensor, cost: torch.Tensor, max_rounds: int = 200) -> torch.Tensor:
-  """Multi-source shortest path costs on an 8-connected grid, batched: (N, H, W).
-
-  ``src`` holds each source cell's initial value (+inf elsewhere), ``cost`` the cost of crossing one cell
-  straight (+inf: not traversable; a diagonal move costs sqrt(2) times as much). Fast sweeping in Warp:
-  each round relaxes every row left-to-right and back (one thread per world and row), then every
-  column up and back, in place, until a round changes nothing (one host check per round). Same fixed
-  point as ``wavefront_reference``.
-  """
-  wp.init()
-  dev = src.device
-  d = torch.where(torch.isfinite(cost), src, torch.full_like(src, math.inf)).float().contiguous()
-  cost = cost.float().contiguous()
-  n, h, w = d.shape
-  wd, wc = wp.from_torch(d), wp.from_torch(cost)
-  changed = torch.zeros(n, dtype=torch.int32, device=dev)
-  wch = wp.from_torch(changed)
-  wdev, stream = wp.device_from_torch(dev), _stream(dev)
-  for _ in range(max_rounds):
-    changed.zero_()
-    wp.launch(_sweep_rows_kernel, dim=(n, h), inputs=[wc], outputs=[wd, wch], device=wdev, stream=stream)
-    wp.launch(_sweep_cols_kernel, dim=(n, w), inputs=[wc], outputs=[wd, wch], device=wdev, stream=stream)
-    if not bool(changed.any()):
-      break
-  return d
-
-
-def descend(field: torch.Tensor, cost: torch.Tensor, start: torch.Tensor, steps: int) -> torch.Tensor:
-  """(N, 2) cells reached from ``start`` (N, 2) (row, col; -1 = none) after up to ``steps`` moves down ``field``."""
-  wp.init()
-  start = start.to(torch.int32).contiguous()
-  out = torch.empty_like(start)
-  wp.launch(
-    _descend_kernel,
-    dim=len(start),
-    inputs=[wp.from_torch(field.contiguous()), wp.from_torch(cost.float().contiguous()), int(steps), wp.from_torch(start)],
-    outputs=[wp.from_torch(out)],
-    device=wp.device_from_torch(field.device),
-    stream=_stream(field.device),
-  )
-  return out.long()
+  planner: Literal["auto", "dijkstra", "sweep", "legacy"] = "auto"
+  """How plans are made (docs/evaluation.md). 'dijkstra' and 'sweep': each world plans on its own
+  schedule (every replan_every steps, or when its goal is reached or given up), with a truncated
+  exact distance transform for the inflation, union-find frontier clusters and the wavefront by
+  Dijkstra (one thread per world) or fast sweeping, all in Warp on the env's device; 'auto':
+  Dijkstra on the CPU, sweeping on CUDA. 'legacy': the original pipeline, kept for timing
+  comparisons (``aslam bench --what frontier``): conv2d disk dilations, SciPy cluster labels on the
+  host, the sweeping wavefront, and every world replanned whenever one of them needs to."""
 
 
 def _disk(radius_cells: float, device) -> torch.Tensor:
@@ -422,24 +263,36 @@ def _dilate(mask: torch.Tensor, kernel: torch.Tensor) -> torch.Tensor:
   return F.conv2d(mask.float()[:, None], kernel, padding=k // 2)[:, 0] > 0.5
 
 
+def _int_d2(radius_cells: float) -> int:
+  """The largest integer squared cell distance d2 with d2 <= radius^2 in float32 (the test of the
+  original torch code: an int64 tensor against a Python float)."""
+  return int(math.floor(np.float32(radius_cells * radius_cells)))
+
+
 class FrontierAgent:
   """Frontier-based exploration (Yamauchi 1997), batched over worlds, on the SLAM map and pose.
 
-  Every ``replan_every`` steps (or when a goal is reached), per world:
+  Each world plans on its own schedule: at the first two steps, every ``replan_every`` steps, and
+  at the step after its goal was reached or given up. A plan of one world:
 
   1. classify the SLAM log-odds grid into free / occupied / unknown (``free_threshold``,
      ``occupied_threshold``);
   2. inflate the occupied cells: cells within ``lethal_radius`` are not traversable, and the cost of
-     traversal rises near obstacles up to ``soft_radius``;
+     traversal rises near obstacles up to ``soft_radius`` (from an exact Euclidean distance
+     transform truncated at ``soft_radius``: ``aslam.gridplan.obstacle_cost``);
   3. frontiers: traversable free cells with an unknown 8-neighbour; clustered into 8-connected
-     components (SciPy on the host), clusters under ``min_cluster`` cells dropped;
-  4. selection by distance and utility in one multi-source wavefront (Bellman-Ford relaxation in
-     torch, all worlds at once): every frontier cell is a source with initial value
-     -utility_weight * min(cluster length, utility_cap), so the field at the robot is
-     min over frontiers of (path cost - weighted utility) and its descent is the path to the chosen
-     frontier (utility_weight 0 gives Yamauchi's nearest frontier);
+     components (union-find), clusters under ``min_cluster`` cells dropped;
+  4. selection by distance and utility in one multi-source wavefront: every frontier cell is a
+     source with initial value -utility_weight * min(cluster length, utility_cap), so the field at
+     the robot is min over frontiers of (path cost - weighted utility) and its descent is the path
+     to the chosen frontier (utility_weight 0 gives Yamauchi's nearest frontier); Dijkstra on the
+     CPU, fast sweeping on CUDA (``FrontierConfig.planner``, ``aslam.gridplan.wavefront``);
   5. when the robot makes no progress for ``stuck_steps`` steps its goal is given up (a disk around it
      is excluded from the frontiers).
+
+  All of it runs in Warp kernels on the env's device, masked to the worlds that plan; on CUDA the
+  only host syncs are the sweeping wavefront's convergence checks (one per round, at every step:
+  some world plans at nearly every step of a large batch).
 
   Every step: follow the field's descent from the robot's cell for ``lookahead`` metres and steer to
   that point with pure pursuit (turn in place above ``turn_in_place``), slowing and stopping for
@@ -453,9 +306,21 @@ class FrontierAgent:
   def __init__(self, cfg: FrontierConfig = FrontierConfig()):
     if cfg.downsample < 1 or cfg.replan_every < 1:
       raise ValueError("FrontierConfig: downsample and replan_every must be >= 1")
+    if cfg.planner not in ("auto", "dijkstra", "sweep", "legacy"):
+      raise ValueError(f"FrontierConfig.planner must be auto, dijkstra, sweep or legacy, got {cfg.planner!r}")
     self.cfg = cfg
-    self.plan_count = 0
-    """Plans made since the last reset (for timing)."""
+    self._plans: torch.Tensor | None = None
+    self._world_plans: torch.Tensor | None = None
+
+  @property
+  def plan_count(self) -> int:
+    """Steps since the last reset at which at least one world planned (reading it syncs on CUDA)."""
+    return int(self._plans) if self._plans is not None else 0
+
+  @property
+  def world_plan_count(self) -> int:
+    """World plans since the last reset: a step that replans k worlds counts k (syncs on CUDA)."""
+    return int(self._world_plans) if self._world_plans is not None else 0
 
   def base_env_config(self) -> EnvConfig:
     return EnvConfig()
@@ -475,10 +340,28 @@ class FrontierAgent:
     self.res = float(slam.cfg.resolution) * self.f
     self.origin = tuple(float(v) for v in slam.grid_origin)
     dev = self.device
-    self.lethal_k = _disk(cfg.lethal_radius / self.res, dev)
-    self.soft_ks = [_disk(r / self.res, dev) for r in np.arange(cfg.lethal_radius + self.res, cfg.soft_radius + 1e-9, self.res)]
-    self.field = torch.full((self.n, self.h, self.w), math.inf, device=dev)
-    self.cost = torch.ones((self.n, self.h, self.w), device=dev)
+    soft_radii = np.arange(cfg.lethal_radius + self.res, cfg.soft_radius + 1e-9, self.res)
+    self._lethal_cells = cfg.lethal_radius / self.res
+    self._soft_cells = [float(r) / self.res for r in soft_radii]
+    self._near_d2 = _int_d2(cfg.goal_radius / self.res)
+    self._blacklist_d2 = _int_d2(cfg.blacklist_radius / self.res)
+    self.legacy = cfg.planner == "legacy"
+    if self.legacy:
+      self.lethal_k = _disk(self._lethal_cells, dev)
+      self.soft_ks = [_disk(r, dev) for r in self._soft_cells]
+      self.field = torch.full((self.n, self.h, self.w), math.inf, device=dev)
+      self.cost = torch.ones((self.n, self.h, self.w), device=dev)
+    else:
+      kw = dict(res=self.res, free_threshold=cfg.free_threshold, occupied_threshold=cfg.occupied_threshold, lethal_radius=self._lethal_cells)
+      kw.update(soft_radii=self._soft_cells, soft_cost=cfg.soft_cost, near_d2=self._near_d2, min_cluster=cfg.min_cluster)
+      kw.update(utility_weight=cfg.utility_weight, utility_cap=cfg.utility_cap, method="auto" if cfg.planner == "auto" else cfg.planner)
+      key = (self.n, self.h, self.w, str(dev), tuple(sorted((k, str(v)) for k, v in kw.items())))
+      if getattr(self, "_planner_key", None) == key:
+        self.planner.reset()  # same worlds and grid: reuse the buffers
+      else:
+        self.planner = GridPlanner(self.n, self.h, self.w, dev, **kw)
+        self._planner_key = key
+      self.field, self.cost = self.planner.field, self.planner.cost
     self.blacklist = torch.zeros((self.n, self.h, self.w), dtype=torch.bool, device=dev)
     self.goal = torch.full((self.n, 2), -1, dtype=torch.long, device=dev)
     self.anchor = env.est_pose[:, :2].to(dev, torch.float32).clone()
@@ -489,9 +372,10 @@ class FrontierAgent:
     self.finished = torch.zeros(self.n, dtype=torch.bool, device=dev)
     """Worlds whose robot stopped for good (no frontier left, or lost for spin_steps)."""
     self.t = 0
-    self.last_plan = -(10**9)
-    self.replan = True
-    self.plan_count = 0
+    self.last_plan = torch.full((self.n,), -(10**9), dtype=torch.long, device=dev)
+    self.replan = torch.ones(self.n, dtype=torch.bool, device=dev)
+    self._plans = torch.zeros((), dtype=torch.long, device=dev)
+    self._world_plans = torch.zeros((), dtype=torch.long, device=dev)
     geo = env.sim.lidar_geometry
     ang = torch.as_tensor(geo.beam_angles, dtype=torch.float32, device=dev)
     self._beam_cos, self._beam_sin = torch.cos(ang), torch.sin(ang)
@@ -500,7 +384,7 @@ class FrontierAgent:
     r = 4
     yy, xx = torch.meshgrid(torch.arange(-r, r + 1, device=dev), torch.arange(-r, r + 1, device=dev), indexing="ij")
     self._near_dy, self._near_dx = yy.reshape(-1), xx.reshape(-1)
-    self._near_d2 = (yy * yy + xx * xx).reshape(-1).float()
+    self._near_off_d2 = (yy * yy + xx * xx).reshape(-1).float()
 
   # --- planning ---------------------------------------------------------------------------------
 
@@ -514,7 +398,33 @@ class FrontierAgent:
       return free, occ
     return lo < -self.cfg.free_threshold, lo > self.cfg.occupied_threshold
 
-  def _plan(self, env, cells: torch.Tensor) -> None:
+  def _logodds(self, env) -> torch.Tensor:
+    """The log-odds grid the planner classifies (the SLAM's own; with ``downsample``, a coarse grid
+    of -inf (free), +inf (occupied) and NaN (unknown) cells from ``_grid``)."""
+    if self.f == 1:
+      return env.slam.logodds
+    free, occ = self._grid(env)
+    lo = torch.full(free.shape, math.nan, device=self.device)
+    return lo.masked_fill(free, -math.inf).masked_fill(occ, math.inf)
+
+  def _plan(self, env, cells: torch.Tensor, need: torch.Tensor) -> None:
+    """Replans the ``need`` worlds (the others keep their field, cost, goal and frontier flag)."""
+    has = self.planner.plan(self._logodds(env), cells, self.blacklist, need)
+    self._finish_plan(cells, need, has)
+
+  def _finish_plan(self, cells: torch.Tensor, need: torch.Tensor, has: torch.Tensor) -> None:
+    self.has_frontier = torch.where(need, has, self.has_frontier)
+    # goal of each world: follow the descent from the robot to its end
+    goal = self._descend(self._start_cells(cells), 4 * (self.h + self.w))
+    goal = torch.where(has[:, None], goal, torch.full_like(goal, -1))
+    self.goal = torch.where(need[:, None], goal, self.goal)
+    self.last_plan = torch.where(need, torch.full_like(self.last_plan, self.t), self.last_plan)
+    self.replan = self.replan & ~need
+    self._plans += need.any()
+    self._world_plans += need.sum()
+
+  def _plan_legacy(self, env, cells: torch.Tensor) -> None:
+    """The original plan of every world at once (``FrontierConfig.planner='legacy'``)."""
     cfg = self.cfg
     free, occ = self._grid(env)
     unknown = ~free & ~occ
@@ -540,15 +450,9 @@ class FrontierAgent:
       util = np.minimum(size_cell * self.res, cfg.utility_cap)
       src_np = np.where(keep, -cfg.utility_weight * util, np.inf).astype(np.float32)
       src = torch.from_numpy(src_np).to(self.device)
-    self.field = wavefront(src, cost)
+    self.field = wavefront(src, cost, method="sweep")
     self.cost = cost
-    self.has_frontier = torch.isfinite(src).flatten(1).any(1)
-    # goal of each world: follow the descent from the robot to its end
-    self.goal = self._descend(self._start_cells(cells), 4 * (self.h + self.w))
-    self.goal = torch.where(self.has_frontier[:, None], self.goal, torch.full_like(self.goal, -1))
-    self.last_plan = self.t
-    self.replan = False
-    self.plan_count += 1
+    self._finish_plan(cells, torch.ones(self.n, dtype=torch.bool, device=self.device), torch.isfinite(src).flatten(1).any(1))
 
   def _near_robot(self, cells: torch.Tensor, radius: float) -> torch.Tensor:
     """(N, h, w) cells within ``radius`` (m) of each world's robot cell."""
@@ -563,7 +467,7 @@ class FrontierAgent:
     r = (cells[:, :1] + self._near_dy[None]).clamp(0, self.h - 1)
     c = (cells[:, 1:] + self._near_dx[None]).clamp(0, self.w - 1)
     vals = self.field[ar[:, None], r, c]
-    d2 = torch.where(torch.isfinite(vals), self._near_d2[None].expand_as(vals), torch.full_like(vals, math.inf))
+    d2 = torch.where(torch.isfinite(vals), self._near_off_d2[None].expand_as(vals), torch.full_like(vals, math.inf))
     k = d2.argmin(1)
     ok = torch.isfinite(d2.gather(1, k[:, None])[:, 0])
     out = torch.stack([r.gather(1, k[:, None])[:, 0], c.gather(1, k[:, None])[:, 0]], dim=-1)
@@ -587,8 +491,17 @@ class FrontierAgent:
     cfg = self.cfg
     pose = env.est_pose.to(self.device, torch.float32)
     cells = self._cells(pose[:, :2])
-    if self.replan or self.t - self.last_plan >= cfg.replan_every or self.t == 1:  # t = 1: the first map
-      self._plan(env, cells)
+    need = self.replan | (self.t - self.last_plan >= cfg.replan_every)
+    if self.t <= 1:  # t = 0: the first plan; t = 1: the first map
+      need = torch.ones_like(need)
+    if self.legacy:
+      if bool(need.any()):
+        self._plan_legacy(env, cells)
+    else:
+      need = need & ~self.finished
+      # the CPU checks for free; on CUDA only the sweeping wavefront syncs (its rounds check anyway)
+      if not ((self.device.type != "cuda" or self.planner.method == "sweep") and not bool(need.any())):
+        self._plan(env, cells, need)
     start = self._start_cells(cells)
     look = self._descend(start, max(1, int(round(cfg.lookahead / self.res))))
     found = start[:, 0] >= 0
@@ -602,10 +515,8 @@ class FrontierAgent:
     stuck = found & (self.since_progress > cfg.stuck_steps) & (self.goal[:, 0] >= 0)
     self.no_frontier = torch.where(self.has_frontier, torch.zeros_like(self.no_frontier), self.no_frontier + 1)
     self.lost_steps = torch.where(found, torch.zeros_like(self.lost_steps), self.lost_steps + 1)
-    if bool((reached | stuck).any()):
-      if bool(stuck.any()):
-        self._give_up(stuck)
-      self.replan = True
+    self._give_up(stuck)
+    self.replan = self.replan | reached | stuck
 
     cmd = self._pursue(pose, self._centre(look), env.sim.ranges)
     spin = torch.stack([torch.zeros(self.n, device=self.device), torch.full((self.n,), cfg.w_max, device=self.device)], dim=-1)
@@ -619,12 +530,8 @@ class FrontierAgent:
     return cmd
 
   def _give_up(self, stuck: torch.Tensor) -> None:
-    rad = self.cfg.blacklist_radius / self.res
-    yy = torch.arange(self.h, device=self.device).view(1, -1, 1)
-    xx = torch.arange(self.w, device=self.device).view(1, 1, -1)
-    g = self.goal
-    disk = ((yy - g[:, 0].view(-1, 1, 1)) ** 2 + (xx - g[:, 1].view(-1, 1, 1)) ** 2) <= rad * rad
-    self.blacklist |= disk & stuck.view(-1, 1, 1)
+    """Excludes a disk of ``blacklist_radius`` around the goal of the ``stuck`` worlds (no host sync)."""
+    mark_disk(self.blacklist, self.goal, self._blacklist_d2, stuck)
     self.since_progress = torch.where(stuck, torch.zeros_like(self.since_progress), self.since_progress)
 
   def _pursue(self, pose: torch.Tensor, target: torch.Tensor, ranges: torch.Tensor) -> torch.Tensor:

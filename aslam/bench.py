@@ -1,4 +1,4 @@
-"""Benchmarks that print tables: ``aslam bench --what sim|slam|accuracy|learner|scaling|floor|all``;
+"""Benchmarks that print tables: ``aslam bench --what sim|slam|accuracy|learner|scaling|floor|frontier|all``;
 ``--compare OLD.json`` prints them beside an earlier run's (``aslam.perf.compare``).
 
 Every stage is timed as its own captured CUDA graph (or a plain launch sequence on the
@@ -133,8 +133,99 @@ def bench_slam(sizes, scene: str, device: str, reps: int, variants=("anchor",), 
   return rows
 
 
+FRONTIER_PLANNERS = ("legacy", "auto", "dijkstra", "sweep")
+"""``FrontierConfig.planner`` values ``bench --what frontier`` compares."""
+
+
+def _frontier_run(scene: str, n: int, device: str, steps: int, planner: str, warmup: int = 3) -> dict:
+  """One timed drive of the frontier explorer with ``planner`` from the evaluation's starts (seed 0)."""
+  from aslam.agents import FrontierAgent, FrontierConfig
+  from aslam.eval.run import EvalOptions, eval_env
+
+  agent = FrontierAgent(FrontierConfig(planner=planner))
+  env, _, starts, _ = eval_env(agent.base_env_config(), scene, EvalOptions(runs=n, steps=steps, seed=0, device=device))
+  dev = env.device
+  sync = (lambda: torch.cuda.synchronize(dev)) if dev.type == "cuda" else (lambda: None)
+  agent.reset(env)
+  for _ in range(warmup):  # Warp module loads and first allocations, then the same episode from its start
+    env.step_command(agent.act(env))
+  env.reset(poses=torch.as_tensor(starts, dtype=torch.float32, device=dev))
+  agent.reset(env)
+  name = "_plan_legacy" if planner == "legacy" else "_plan"
+  plan = getattr(agent, name)
+  plan_s = [0.0]
+
+  def timed(*args):
+    sync()
+    t0 = time.perf_counter()
+    plan(*args)
+    sync()
+    plan_s[0] += time.perf_counter() - t0
+
+  setattr(agent, name, timed)
+  active = torch.ones(env.num_envs, dtype=torch.bool, device=dev)
+  act_s = env_s = 0.0
+  for _ in range(steps):
+    sync()
+    t0 = time.perf_counter()
+    cmd = agent.act(env)
+    sync()
+    t1 = time.perf_counter()
+    env.step_command(cmd * active[:, None])
+    active = active & ~env.terminated
+    sync()
+    env_s += time.perf_counter() - t1
+    act_s += t1 - t0
+  world_plans = agent.world_plan_count
+  return {
+    "n": env.num_envs,
+    "act_ms": 1e3 * act_s / steps,
+    "plan_ms_per_step": 1e3 * plan_s[0] / steps,
+    "world_plan_ms": 1e3 * plan_s[0] / max(world_plans, 1),
+    "plan_calls": agent.plan_count,
+    "world_plans": world_plans,
+    "env_ms": 1e3 * env_s / steps,
+    "running": int(active.sum()),
+    "finished": int(agent.finished.sum()),
+  }
+
+
+def bench_frontier(scene: str, n: int, device: str, steps: int, planners, repeats: int = 1, log=print) -> list[dict]:
+  """The frontier explorer's cost per step and per plan, for each ``FrontierConfig.planner`` in
+  ``planners``, over ``steps`` steps of the evaluation protocol (``aslam.eval.run.eval_env``, seed
+  0; procedural scenes: one world per layout, ``n`` ignored), ``repeats`` times interleaved (the
+  medians are reported). Every act() and every plan is timed with a device synchronization."""
+  import statistics
+
+  if not str(device).startswith("cuda"):
+    torch.set_num_threads(1)  # as aslam eval: small tensors, shared cores
+  runs: dict[str, list[dict]] = {p: [] for p in planners}
+  for r in range(repeats):
+    for p in planners:
+      runs[p].append(_frontier_run(scene, n, device, steps, p))
+      x = runs[p][-1]
+      log(f"  frontier {p} (repeat {r + 1}/{repeats}): {x['act_ms']:.1f} ms/step, {x['world_plans']} world plans, {x['world_plan_ms']:.2f} ms each")
+  rows = []
+  for p in planners:
+    med = {k: statistics.median(x[k] for x in runs[p]) for k in runs[p][0]}
+    rows.append({"planner": p, **med, "repeats": repeats})
+  return rows
+
+
+def _print_frontier(scene: str, steps: int, rows: list[dict]) -> None:
+  print(f"\nfrontier explorer ({scene}, {steps} steps; medians of {rows[0]['repeats']} runs)")
+  print("| planner | N | act ms/step | plan ms/step | plan calls | world plans | ms / world plan | env ms/step | act speed-up |")
+  print("|---|---|---|---|---|---|---|---|---|")
+  base = rows[0]["act_ms"]
+  for r in rows:
+    print(
+      f"| {r['planner']} | {r['n']:.0f} | {r['act_ms']:.1f} | {r['plan_ms_per_step']:.1f} | {r['plan_calls']:.0f} | {r['world_plans']:.0f} "
+      f"| {r['world_plan_ms']:.2f} | {r['env_ms']:.1f} | {base / r['act_ms']:.1f}x |"
+    )
+
+
 def bench(
-  what: Literal["sim", "slam", "accuracy", "learner", "scaling", "floor", "all", "none"] = "all",
+  what: Literal["sim", "slam", "accuracy", "learner", "scaling", "floor", "frontier", "all", "none"] = "all",
   sizes: tuple[int, ...] | None = None,
   scene: str = "env1",
   device: str | None = None,
@@ -154,6 +245,10 @@ def bench(
   learner_mini_batches: int = 4,
   scaling_steps: int = 32,
   scaling_budget_s: float = 0.0,
+  frontier_scene: str = "procedural:test:20",
+  frontier_steps: int = 300,
+  frontier_planners: tuple[str, ...] = ("legacy", "auto"),
+  frontier_repeats: int = 1,
   accuracy_scenes: tuple[str, ...] = ("env1", "env2", "env3", "warehouse"),
   accuracy_drivers: tuple[str, ...] = ("wander", "frontier", "policy", "random"),
   accuracy_policy: str = "env1_uncertainty",
@@ -168,7 +263,8 @@ def bench(
     what: 'sim', 'slam', 'accuracy', 'learner' (PPO update and policy step variants,
       aslam.perf.learner), 'scaling' (env-steps/s and memory per env for each size, one process
       per size, aslam.perf.scaling), 'floor' (bytes and FLOPs per env-step of each stage,
-      aslam.perf.floor; no timing), 'all' (sim, slam, accuracy, learner) or 'none' (with --load).
+      aslam.perf.floor; no timing), 'frontier' (the frontier explorer's cost per step and per plan,
+      ``bench_frontier``), 'all' (sim, slam, accuracy, learner) or 'none' (with --load).
     sizes: numbers of envs; default 1024, 4096, 8192, 16384 on CUDA (scaling: up to 32768), 4 and 16 on the CPU.
     scene: scene name or MJCF path.
     device: warp device (default: CUDA if present).
@@ -188,6 +284,12 @@ def bench(
     learner_mini_batches: mini-batches per epoch of the learner benchmark.
     scaling_steps: rollout steps per env of the scaling benchmark's PPO iterations.
     scaling_budget_s: start no further size after this many seconds (0: no limit).
+    frontier_scene: scene of the frontier benchmark (procedural scenes: one world per layout;
+      other scenes: the first of ``sizes`` worlds, default 20).
+    frontier_steps: steps of each timed frontier drive.
+    frontier_planners: ``FrontierConfig.planner`` values to compare (legacy: the original planner;
+      the first is the speed-up's baseline).
+    frontier_repeats: interleaved timed drives per planner (the median is reported).
     out: optional JSON file for the raw numbers (what --compare and --load read).
     compare: an earlier run's JSON: print this run's tables beside it (ratio old / new time).
     load: compare this JSON instead of running anything (with --compare).
@@ -197,7 +299,7 @@ def bench(
   from aslam.safety import check_writable, require, require_int
   from aslam.warp_util import default_device
 
-  whats = ("sim", "slam", "accuracy", "learner", "scaling", "floor", "all", "none")
+  whats = ("sim", "slam", "accuracy", "learner", "scaling", "floor", "frontier", "all", "none")
   require(what in whats, f"--what must be one of {', '.join(whats)}, got {what!r}")
   require_int("--reps", reps)
   require_int("--repeats", repeats)
@@ -206,6 +308,10 @@ def bench(
   require_int("--learner-steps", learner_steps)
   require_int("--learner-mini-batches", learner_mini_batches)
   require_int("--scaling-steps", scaling_steps)
+  require_int("--frontier-steps", frontier_steps)
+  require_int("--frontier-repeats", frontier_repeats)
+  for v in frontier_planners:
+    require(v in FRONTIER_PLANNERS, f"--frontier-planners: unknown planner {v!r}; known: {', '.join(FRONTIER_PLANNERS)}")
   for v in learner_variants or ():
     require(v in LEARNER_VARIANTS, f"--learner-variants: unknown variant {v!r}; known: {', '.join(LEARNER_VARIANTS)}")
   for n in sizes or ():
@@ -226,6 +332,7 @@ def bench(
   wp.config.quiet = True
   device = device or default_device()
   cuda = device.startswith("cuda")
+  given_sizes = sizes
   if sizes is None:
     sizes = ((1024, 4096, 8192, 16384, 32768) if what == "scaling" else (1024, 4096, 8192, 16384)) if cuda else (4, 16)
   name = wp.get_device(device).name
@@ -313,6 +420,14 @@ def bench(
     results["scaling"] = res["rows"]
     results["scaling_mem"] = res["mem"]
     results["scaling_stopped"] = res["stopped"]
+  if what == "frontier":
+    rows = bench_frontier(frontier_scene, given_sizes[0] if given_sizes else 20, device, frontier_steps, frontier_planners, frontier_repeats)
+    _print_frontier(frontier_scene, frontier_steps, rows)
+    results["frontier"] = [
+      {"stage": stage, "n": int(r["n"]), "variant": r["planner"], "ms": r[key], **r}
+      for r in rows
+      for stage, key in (("act", "act_ms"), ("world plan", "world_plan_ms"), ("env step", "env_ms"))
+    ]
   if what == "floor":
     from aslam.perf.floor import floor_table, format_floor
 

@@ -39,7 +39,7 @@ from aslam.sim.randomize import RandomizationConfig
 from aslam.slam import MapBackend
 from aslam.uncertainty import UncertaintyConfig, u_fixed
 
-__all__ = ["EvalOptions", "SceneResult", "eval_env_config", "evaluate_scene", "eval", "METRICS"]
+__all__ = ["EvalOptions", "SceneResult", "eval_env_config", "eval_env", "evaluate_scene", "eval", "METRICS"]
 
 METRICS: dict[str, tuple[str, str, str]] = {
   "cells": ("unique visited cells (0.10 m, ground truth)", "max", "{:.0f}"),
@@ -204,8 +204,10 @@ def spawn_starts(env: ActiveSlamEnv, runs: int, seed: int) -> np.ndarray:
   return pool[idx].astype(np.float64)
 
 
-def evaluate_scene(agent, scene: str, opts: EvalOptions, starts: np.ndarray | None = None, log=print) -> SceneResult:
-  """Runs ``opts.runs`` episodes of ``agent`` in ``scene`` in parallel; ``starts`` (runs, 3) fixes the spawn poses."""
+def eval_env(base: EnvConfig, scene: str, opts: EvalOptions, starts: np.ndarray | None = None) -> tuple[ActiveSlamEnv, Any, np.ndarray, EvalOptions]:
+  """The evaluation's environment for an agent whose environment is ``base``, reset to its spawn
+  poses: (env, free-space raster, starts (runs, 3), options with the number of runs settled).
+  ``starts`` fixes the spawn poses; procedural scenes have one run per layout."""
   from aslam.warp_util import default_device
 
   device = opts.device or default_device()
@@ -219,15 +221,20 @@ def evaluate_scene(agent, scene: str, opts: EvalOptions, starts: np.ndarray | No
     opts = dataclasses.replace(opts, runs=len(layouts))
   else:
     raster = scene_raster(scene, opts.raster)
-  cfg = eval_env_config(agent.base_env_config(), scene, raster, opts, device)
-  env = ActiveSlamEnv(cfg)
-  sim, dev, n, steps = env.sim, env.device, env.num_envs, opts.steps
+  env = ActiveSlamEnv(eval_env_config(base, scene, raster, opts, device))
   if procedural:
     pstarts = procedural_starts(env, opts.seed)
     starts = pstarts if starts is None else starts
   elif starts is None:
-    starts = spawn_starts(env, n, opts.seed)
-  env.reset(poses=torch.as_tensor(starts, dtype=torch.float32, device=dev))
+    starts = spawn_starts(env, env.num_envs, opts.seed)
+  env.reset(poses=torch.as_tensor(starts, dtype=torch.float32, device=env.device))
+  return env, raster, starts, opts
+
+
+def evaluate_scene(agent, scene: str, opts: EvalOptions, starts: np.ndarray | None = None, log=print) -> SceneResult:
+  """Runs ``opts.runs`` episodes of ``agent`` in ``scene`` in parallel; ``starts`` (runs, 3) fixes the spawn poses."""
+  env, raster, starts, opts = eval_env(agent.base_env_config(), scene, opts, starts)
+  sim, dev, n, steps = env.sim, env.device, env.num_envs, opts.steps
   free_t = torch.as_tensor(raster.free, device=dev)
   geo = sim.lidar_geometry
   seen = SeenCells(n, raster.shape, raster.origin, raster.resolution, geo.beam_angles, geo.mount, geo.max_range, dev)

@@ -2,7 +2,7 @@
 
 A results file (``aslam bench --out``) holds a header (device, date) and one list of rows per
 table (``sim``, ``slam``, ``learner``, ``scaling``, ``train``); a row is keyed by its
-(stage, n, variant) and carries ``ms`` (time per step or per update). Rows of the two runs with
+(stage, n, variant) and carries ``ms`` (time per step, per update or per plan). Rows of the two runs with
 the same table and key are paired; the ratio is old ms / new ms, so > 1 is a speed-up and < 1 a
 regression. Rows only in one run are listed as such. The ``accuracy`` dict is compared by ATE
 and mean U.
@@ -17,7 +17,7 @@ from typing import Any
 
 __all__ = ["TABLES", "load_results", "compare_results", "format_comparison"]
 
-TABLES = ("sim", "slam", "learner", "scaling", "train")
+TABLES = ("sim", "slam", "learner", "scaling", "train", "frontier")
 """Tables of row dicts in a results file, compared row by row."""
 
 REGRESSION = 0.9

@@ -327,7 +327,13 @@ class FrontierAgent:
 
   # --- set-up -----------------------------------------------------------------------------------
 
-  def reset(self, env) -> None:
+  def reset(self, env, env_ids: torch.Tensor | None = None) -> None:
+    """Starts the episodes of all worlds, or with ``env_ids`` (indices or an (N,) bool mask) of
+    those worlds only, after the env reset them (auto-reset): their blacklist, goal, counters and
+    plan are cleared, the other worlds go on. No host sync."""
+    if env_ids is not None and getattr(self, "n", None) == env.num_envs:
+      self._reset_worlds(env, env_ids)
+      return
     slam = env.slam
     if not isinstance(slam, MapBackend):
       raise ValueError("the frontier agent needs a SLAM backend with a log-odds map (the Warp SLAM: --slam warp)")
@@ -372,6 +378,8 @@ class FrontierAgent:
     self.finished = torch.zeros(self.n, dtype=torch.bool, device=dev)
     """Worlds whose robot stopped for good (no frontier left, or lost for spin_steps)."""
     self.t = 0
+    self.born = torch.zeros(self.n, dtype=torch.long, device=dev)
+    """The step at which each world's episode started (its first two steps plan)."""
     self.last_plan = torch.full((self.n,), -(10**9), dtype=torch.long, device=dev)
     self.replan = torch.ones(self.n, dtype=torch.bool, device=dev)
     self._plans = torch.zeros((), dtype=torch.long, device=dev)
@@ -385,6 +393,25 @@ class FrontierAgent:
     yy, xx = torch.meshgrid(torch.arange(-r, r + 1, device=dev), torch.arange(-r, r + 1, device=dev), indexing="ij")
     self._near_dy, self._near_dx = yy.reshape(-1), xx.reshape(-1)
     self._near_off_d2 = (yy * yy + xx * xx).reshape(-1).float()
+
+  def _reset_worlds(self, env, env_ids: torch.Tensor) -> None:
+    m = torch.as_tensor(env_ids, device=self.device)
+    if m.dtype != torch.bool:
+      m = torch.zeros(self.n, dtype=torch.bool, device=self.device).index_fill_(0, m.long(), True)
+    self.blacklist &= ~m[:, None, None]
+    self.goal = torch.where(m[:, None], torch.full_like(self.goal, -1), self.goal)
+    self.anchor = torch.where(m[:, None], env.est_pose[:, :2].to(self.device, torch.float32), self.anchor)
+    for name in ("since_progress", "no_frontier", "lost_steps"):
+      setattr(self, name, torch.where(m, torch.zeros_like(getattr(self, name)), getattr(self, name)))
+    self.has_frontier = self.has_frontier & ~m
+    self.finished = self.finished & ~m
+    self.born = torch.where(m, torch.full_like(self.born, self.t), self.born)
+    self.last_plan = torch.where(m, torch.full_like(self.last_plan, -(10**9)), self.last_plan)
+    self.replan = self.replan | m
+    if self.legacy:
+      self.field[m] = math.inf
+    else:
+      self.planner.reset(m)
 
   # --- planning ---------------------------------------------------------------------------------
 
@@ -491,9 +518,9 @@ class FrontierAgent:
     cfg = self.cfg
     pose = env.est_pose.to(self.device, torch.float32)
     cells = self._cells(pose[:, :2])
-    need = self.replan | (self.t - self.last_plan >= cfg.replan_every)
-    if self.t <= 1:  # t = 0: the first plan; t = 1: the first map
-      need = torch.ones_like(need)
+    # a world plans at the first two steps of its episode (the second: its first map), when due and
+    # after reaching or giving up its goal
+    need = self.replan | (self.t - self.last_plan >= cfg.replan_every) | (self.t - self.born <= 1)
     if self.legacy:
       if bool(need.any()):
         self._plan_legacy(env, cells)

@@ -676,13 +676,16 @@ class GridPlanner:
     self._wp = {k: wp.from_torch(getattr(self, k)) for k in ("cost", "field", "box", "work", "lab", "size", "has", "_soft", "_changed")}
     self._wp_heap = [wp.from_torch(t) for t in self.heap] if self.heap is not None else None
 
-  def reset(self) -> None:
-    """Back to no known cell (a new episode of every world)."""
-    self.cost.fill_(math.inf)
-    self.field.fill_(math.inf)
-    self.box.copy_(torch.tensor([[self.h, -1, self.w, -1]] * self.n, dtype=torch.int32))
-    self.lab.fill_(-1)
-    self.size.zero_()
+  def reset(self, worlds: torch.Tensor | None = None) -> None:
+    """Back to no known cell: every world (a new episode of all), or the ``worlds`` of an (N,) bool
+    mask."""
+    if worlds is None:
+      worlds = torch.ones(self.n, dtype=torch.bool, device=self.device)
+    m = worlds.to(self.device, torch.bool)
+    for t, v in ((self.cost, math.inf), (self.field, math.inf), (self.lab, -1), (self.size, 0)):
+      t.masked_fill_(m.view(-1, *([1] * (t.dim() - 1))), v)
+    empty = torch.tensor([self.h, -1, self.w, -1], dtype=torch.int32, device=self.device)
+    self.box.copy_(torch.where(m[:, None], empty, self.box))
 
   def _run(self, kernel, dim, inputs) -> None:
     _launch(kernel, dim, inputs, self.device)

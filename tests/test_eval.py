@@ -282,6 +282,34 @@ def test_frontier_explores_env2():
   assert (res.cells > 100).all()
 
 
+PILLAR = '<geom type="cylinder" group="0" contype="1" conaffinity="2" pos="0.4 0.4 0.25" size="0.25 0.25"/>'
+
+
+@pytest.mark.slow
+def test_frontier_maps_a_room_stops_and_resets_worlds(tmp_path):
+  # a 2.4 m room with a pillar: both runs map it, stop for good (no frontier left for 70 steps)
+  # without a collision; then a reset of world 1 alone clears its plan and counters, not world 0's
+  agent = FrontierAgent()
+  opts = EvalOptions(runs=2, steps=300, seed=0, device="cpu", curve_every=50)
+  res = evaluate_scene(agent, str(room(tmp_path, half=1.2, extra=PILLAR)), opts)
+  assert not res.collided.any() and (res.explored_pct >= 95.0).all(), f"explored {res.explored_pct}"
+  assert agent.finished.all() and agent.world_plan_count >= 4
+  from aslam.eval.run import eval_env
+
+  env, _, _, _ = eval_env(agent.base_env_config(), str(room(tmp_path, half=1.2, extra=PILLAR)), opts)
+  agent.reset(env)
+  for _ in range(20):
+    env.step_command(agent.act(env))
+  agent.blacklist[:, :3, :3] = True
+  field0, box0 = agent.field[0].clone(), agent.planner.box[0].clone()
+  agent.reset(env, torch.tensor([1]))
+  assert torch.isinf(agent.field[1]).all() and agent.planner.box[1, 1] < 0 and not agent.blacklist[1].any()
+  assert torch.equal(agent.field[0], field0) and torch.equal(agent.planner.box[0], box0) and agent.blacklist[0, :3, :3].all()
+  plans = agent.world_plan_count
+  agent.act(env)
+  assert agent.world_plan_count > plans and torch.isfinite(agent.field[1]).any()
+
+
 def test_policy_agent_from_a_checkpoint(tmp_path):
   from rsl_rl.utils import resolve_class
   from tensordict import TensorDict

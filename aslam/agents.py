@@ -26,10 +26,11 @@ from typing import TYPE_CHECKING, Literal, Protocol
 import numpy as np
 import torch
 import torch.nn.functional as F
+import warp as wp
 from scipy import ndimage
 
 from aslam.env.config import EnvConfig, action_to_command
-from aslam.gridplan import GridPlanner, descend, mark_disk, wavefront, wavefront_reference
+from aslam.gridplan import GridPlanner, descend, descend_from, nearest_reached, wavefront, wavefront_reference
 from aslam.slam import MapBackend
 
 if TYPE_CHECKING:
@@ -47,6 +48,7 @@ __all__ = [
   "drive",
   "wavefront",
   "wavefront_reference",
+  "descend",
 ]
 
 
@@ -269,6 +271,245 @@ def _int_d2(radius_cells: float) -> int:
   return int(math.floor(np.float32(radius_cells * radius_cells)))
 
 
+@wp.struct
+class _StepParams:
+  """What ``_step_kernel`` needs of ``FrontierConfig`` and the grid (lengths in metres)."""
+
+  ox: float
+  oy: float
+  res: float
+  look_steps: int
+  goal_radius: float
+  stuck_steps: int
+  spin_steps: int
+  blacklist_r: int
+  blacklist_d2: int
+  v_max: float
+  w_max: float
+  turn_in_place: float
+  heading_gain: float
+  stop_distance: float
+  slow_distance: float
+  mount_x: float
+  mount_y: float
+  max_range: float
+
+
+@wp.kernel
+def _need_kernel(
+  pose: wp.array2d[float],
+  p: _StepParams,
+  h: int,
+  w: int,
+  t: int,
+  every: int,
+  skip_finished: int,
+  replan: wp.array[wp.bool],
+  last_plan: wp.array[int],
+  born: wp.array[int],
+  finished: wp.array[wp.bool],
+  cells: wp.array2d[int],
+  need: wp.array[wp.bool],
+  any_need: wp.array[int],
+):
+  """Each world's cell (row, col) and whether it plans now: at the first two steps of its episode
+  (the second: its first map), ``every`` steps after its last plan, and after its goal was reached
+  or given up (``replan``); not once it has finished (with ``skip_finished``)."""
+  e = wp.tid()
+  c = int(wp.floor((pose[e, 0] - p.ox) / p.res))
+  r = int(wp.floor((pose[e, 1] - p.oy) / p.res))
+  cells[e, 0] = wp.clamp(r, 0, h - 1)
+  cells[e, 1] = wp.clamp(c, 0, w - 1)
+  nd = replan[e] or (t - last_plan[e] >= every) or (t - born[e] <= 1)
+  if skip_finished != 0 and finished[e]:
+    nd = False
+  need[e] = nd
+  if nd:
+    any_need[0] = 1
+
+
+@wp.kernel
+def _finish_kernel(
+  field: wp.array3d[float],
+  cost: wp.array3d[float],
+  cells: wp.array2d[int],
+  need: wp.array[wp.bool],
+  has: wp.array[wp.bool],
+  t: int,
+  steps: int,
+  has_frontier: wp.array[wp.bool],
+  goal: wp.array2d[int],
+  last_plan: wp.array[int],
+  replan: wp.array[wp.bool],
+  counts: wp.array[int],
+):
+  """After a plan of the ``need`` worlds: the goal (the end of the descent from the robot's start
+  cell, none without a frontier), the plan step, and the plan counter."""
+  e = wp.tid()
+  if not need[e]:
+    return
+  has_frontier[e] = has[e]
+  si, sj = nearest_reached(field, e, cells[e, 0], cells[e, 1], 4)
+  gi = int(-1)
+  gj = int(-1)
+  if has[e] and si >= 0:
+    gi, gj = descend_from(field, cost, e, si, sj, steps)
+  goal[e, 0] = gi
+  goal[e, 1] = gj
+  last_plan[e] = t
+  replan[e] = False
+  wp.atomic_add(counts, 1, 1)
+
+
+@wp.func
+def _sign(x: float) -> float:
+  s = float(0.0)
+  if x > 0.0:
+    s = 1.0
+  elif x < 0.0:
+    s = -1.0
+  return s
+
+
+@wp.kernel
+def _step_kernel(
+  pose: wp.array2d[float],
+  cells: wp.array2d[int],
+  field: wp.array3d[float],
+  cost: wp.array3d[float],
+  ranges: wp.array2d[float],
+  beam_cos: wp.array[float],
+  beam_sin: wp.array[float],
+  p: _StepParams,
+  goal: wp.array2d[int],
+  anchor: wp.array2d[float],
+  since_progress: wp.array[int],
+  no_frontier: wp.array[int],
+  lost_steps: wp.array[int],
+  has_frontier: wp.array[wp.bool],
+  finished: wp.array[wp.bool],
+  replan: wp.array[wp.bool],
+  blacklist: wp.array3d[wp.bool],
+  cmd: wp.array2d[float],
+):
+  """One step of one world between plans (``FrontierAgent.act``): the start cell and the lookahead
+  point down the field, goal reached / progress / stuck / give-up bookkeeping, and the command:
+  pure pursuit with the lidar safety layer, a turn in place when lost or at the goal, a stop for
+  good once finished."""
+  e = wp.tid()
+  px = pose[e, 0]
+  py = pose[e, 1]
+  th = pose[e, 2]
+  si, sj = nearest_reached(field, e, cells[e, 0], cells[e, 1], 4)
+  li, lj = descend_from(field, cost, e, si, sj, p.look_steps)
+  found = si >= 0
+  gi = goal[e, 0]
+  gj = goal[e, 1]
+  gx = p.ox + (float(wp.max(gj, 0)) + 0.5) * p.res
+  gy = p.oy + (float(wp.max(gi, 0)) + 0.5) * p.res
+  near_goal = gi >= 0 and wp.sqrt((gx - px) * (gx - px) + (gy - py) * (gy - py)) < p.goal_radius
+  reached = found and ((li == si and lj == sj) or near_goal)
+  # progress: the robot must get 0.3 m away from where it last was within stuck_steps
+  ax = anchor[e, 0]
+  ay = anchor[e, 1]
+  sp = since_progress[e] + 1
+  if wp.sqrt((px - ax) * (px - ax) + (py - ay) * (py - ay)) > 0.3:
+    anchor[e, 0] = px
+    anchor[e, 1] = py
+    sp = 0
+  stuck = found and sp > p.stuck_steps and gi >= 0
+  nf = no_frontier[e] + 1
+  if has_frontier[e]:
+    nf = 0
+  ls = lost_steps[e] + 1
+  if found:
+    ls = 0
+  if stuck:  # give the goal up: a disk around it leaves the frontiers for the rest of the episode
+    r = p.blacklist_r
+    for a in range(-r, r + 1):
+      for b in range(-r, r + 1):
+        y = gi + a
+        x = gj + b
+        if a * a + b * b <= p.blacklist_d2 and y >= 0 and y < blacklist.shape[1] and x >= 0 and x < blacklist.shape[2]:
+          blacklist[e, y, x] = True
+    sp = 0
+  since_progress[e] = sp
+  no_frontier[e] = nf
+  lost_steps[e] = ls
+  if reached or stuck:
+    replan[e] = True
+  # pure pursuit towards the lookahead point's centre
+  tx = p.ox + (float(lj) + 0.5) * p.res
+  ty = p.oy + (float(li) + 0.5) * p.res
+  c = wp.cos(th)
+  s = wp.sin(th)
+  dx = tx - px
+  dy = ty - py
+  lx = c * dx + s * dy
+  ly = -s * dx + c * dy
+  alpha = wp.atan2(ly, lx)
+  dist = wp.max(wp.sqrt(lx * lx + ly * ly), 1.0e-3)
+  v = p.v_max * wp.clamp(1.0 - wp.abs(alpha) / p.turn_in_place, 0.0, 1.0)
+  kappa = 2.0 * wp.sin(alpha) / dist  # the arc through the lookahead point
+  v = wp.min(v, p.w_max / wp.max(wp.abs(kappa), 1.0e-6))
+  # w = v kappa, but at least heading_gain * alpha so that slow motion still turns
+  om = _sign(alpha) * wp.max(wp.abs(v * kappa), p.heading_gain * wp.abs(alpha))
+  om = wp.clamp(om, -p.w_max, p.w_max)
+  if wp.abs(alpha) >= p.turn_in_place:
+    om = p.w_max * _sign(alpha)
+  # lidar safety: obstacle points in the robot frame, inside the swept width ahead
+  front = float(wp.inf)
+  for k in range(ranges.shape[1]):
+    rk = ranges[e, k]
+    if rk < p.max_range - 1.0e-3:
+      bx = p.mount_x + rk * beam_cos[k]
+      by = p.mount_y + rk * beam_sin[k]
+      if wp.abs(by) < 0.16 and bx > 0.0:
+        front = wp.min(front, bx - 0.04)  # clearance from the bumper
+  scale = wp.clamp((front - p.stop_distance) / (p.slow_distance - p.stop_distance), 0.0, 1.0)
+  v = wp.min(v, p.v_max * scale)
+  if front < p.stop_distance and wp.abs(om) < 0.3 * p.w_max:
+    om = p.w_max
+    if alpha < 0.0:
+      om = -p.w_max
+  v = wp.clamp(v, 0.0, p.v_max)
+  om = wp.clamp(om, -p.w_max, p.w_max)
+  if not found or reached:  # lost, or at the goal until the next plan: turn in place
+    v = 0.0
+    om = p.w_max
+  fin = finished[e] or nf > p.spin_steps or ls > p.spin_steps
+  finished[e] = fin
+  if fin:
+    v = 0.0
+    om = 0.0
+  cmd[e, 0] = v
+  cmd[e, 1] = om
+
+
+_STATE = (
+  "goal",
+  "anchor",
+  "since_progress",
+  "no_frontier",
+  "lost_steps",
+  "has_frontier",
+  "finished",
+  "replan",
+  "blacklist",
+  "born",
+  "last_plan",
+  "cells",
+  "need",
+  "_any",
+  "_counts",
+  "_all",
+  "cmd",
+  "_beam_cos",
+  "_beam_sin",
+)
+"""The agent's per-world state tensors, updated in place by its kernels (their Warp views are made once per reset)."""
+
+
 class FrontierAgent:
   """Frontier-based exploration (Yamauchi 1997), batched over worlds, on the SLAM map and pose.
 
@@ -309,18 +550,17 @@ class FrontierAgent:
     if cfg.planner not in ("auto", "dijkstra", "sweep", "legacy"):
       raise ValueError(f"FrontierConfig.planner must be auto, dijkstra, sweep or legacy, got {cfg.planner!r}")
     self.cfg = cfg
-    self._plans: torch.Tensor | None = None
-    self._world_plans: torch.Tensor | None = None
+    self._counts: torch.Tensor | None = None
 
   @property
   def plan_count(self) -> int:
     """Steps since the last reset at which at least one world planned (reading it syncs on CUDA)."""
-    return int(self._plans) if self._plans is not None else 0
+    return int(self._counts[0]) if self._counts is not None else 0
 
   @property
   def world_plan_count(self) -> int:
     """World plans since the last reset: a step that replans k worlds counts k (syncs on CUDA)."""
-    return int(self._world_plans) if self._world_plans is not None else 0
+    return int(self._counts[1]) if self._counts is not None else 0
 
   def base_env_config(self) -> EnvConfig:
     return EnvConfig()
@@ -369,45 +609,57 @@ class FrontierAgent:
         self._planner_key = key
       self.field, self.cost = self.planner.field, self.planner.cost
     self.blacklist = torch.zeros((self.n, self.h, self.w), dtype=torch.bool, device=dev)
-    self.goal = torch.full((self.n, 2), -1, dtype=torch.long, device=dev)
+    i32 = dict(dtype=torch.int32, device=dev)
+    self.goal = torch.full((self.n, 2), -1, **i32)
     self.anchor = env.est_pose[:, :2].to(dev, torch.float32).clone()
-    self.since_progress = torch.zeros(self.n, dtype=torch.long, device=dev)
-    self.no_frontier = torch.zeros(self.n, dtype=torch.long, device=dev)
-    self.lost_steps = torch.zeros(self.n, dtype=torch.long, device=dev)
+    self.since_progress = torch.zeros(self.n, **i32)
+    self.no_frontier = torch.zeros(self.n, **i32)
+    self.lost_steps = torch.zeros(self.n, **i32)
     self.has_frontier = torch.zeros(self.n, dtype=torch.bool, device=dev)
     self.finished = torch.zeros(self.n, dtype=torch.bool, device=dev)
     """Worlds whose robot stopped for good (no frontier left, or lost for spin_steps)."""
     self.t = 0
-    self.born = torch.zeros(self.n, dtype=torch.long, device=dev)
+    self.born = torch.zeros(self.n, **i32)
     """The step at which each world's episode started (its first two steps plan)."""
-    self.last_plan = torch.full((self.n,), -(10**9), dtype=torch.long, device=dev)
+    self.last_plan = torch.full((self.n,), -(10**9), **i32)
     self.replan = torch.ones(self.n, dtype=torch.bool, device=dev)
-    self._plans = torch.zeros((), dtype=torch.long, device=dev)
-    self._world_plans = torch.zeros((), dtype=torch.long, device=dev)
+    self.cells = torch.zeros((self.n, 2), **i32)
+    self.need = torch.zeros(self.n, dtype=torch.bool, device=dev)
+    self._any = torch.zeros(1, **i32)
+    self._counts = torch.zeros(2, **i32)
+    self._all = torch.ones(self.n, dtype=torch.bool, device=dev)
+    self.cmd = torch.zeros((self.n, 2), device=dev)
     geo = env.sim.lidar_geometry
     ang = torch.as_tensor(geo.beam_angles, dtype=torch.float32, device=dev)
-    self._beam_cos, self._beam_sin = torch.cos(ang), torch.sin(ang)
-    self._mount = geo.mount[:2]
-    self._max_range = geo.max_range
-    r = 4
-    yy, xx = torch.meshgrid(torch.arange(-r, r + 1, device=dev), torch.arange(-r, r + 1, device=dev), indexing="ij")
-    self._near_dy, self._near_dx = yy.reshape(-1), xx.reshape(-1)
-    self._near_off_d2 = (yy * yy + xx * xx).reshape(-1).float()
+    self._beam_cos, self._beam_sin = torch.cos(ang).contiguous(), torch.sin(ang).contiguous()
+    p = _StepParams()
+    p.ox, p.oy, p.res = self.origin[0], self.origin[1], self.res
+    p.look_steps = max(1, int(round(cfg.lookahead / self.res)))
+    p.goal_radius, p.stuck_steps, p.spin_steps = cfg.goal_radius, cfg.stuck_steps, cfg.spin_steps
+    p.blacklist_d2 = self._blacklist_d2
+    p.blacklist_r = int(math.isqrt(max(self._blacklist_d2, 0)))
+    p.v_max, p.w_max, p.turn_in_place, p.heading_gain = cfg.v_max, cfg.w_max, cfg.turn_in_place, cfg.heading_gain
+    p.stop_distance, p.slow_distance = cfg.stop_distance, cfg.slow_distance
+    p.mount_x, p.mount_y, p.max_range = float(geo.mount[0]), float(geo.mount[1]), float(geo.max_range)
+    self._params = p
+    self._wp = {k: wp.from_torch(getattr(self, k)) for k in _STATE}
+    self._wdev, self._stream = wp.device_from_torch(dev), (wp.stream_from_torch(torch.cuda.current_stream(dev)) if dev.type == "cuda" else None)
 
   def _reset_worlds(self, env, env_ids: torch.Tensor) -> None:
     m = torch.as_tensor(env_ids, device=self.device)
     if m.dtype != torch.bool:
       m = torch.zeros(self.n, dtype=torch.bool, device=self.device).index_fill_(0, m.long(), True)
-    self.blacklist &= ~m[:, None, None]
-    self.goal = torch.where(m[:, None], torch.full_like(self.goal, -1), self.goal)
-    self.anchor = torch.where(m[:, None], env.est_pose[:, :2].to(self.device, torch.float32), self.anchor)
-    for name in ("since_progress", "no_frontier", "lost_steps"):
-      setattr(self, name, torch.where(m, torch.zeros_like(getattr(self, name)), getattr(self, name)))
-    self.has_frontier = self.has_frontier & ~m
-    self.finished = self.finished & ~m
-    self.born = torch.where(m, torch.full_like(self.born, self.t), self.born)
-    self.last_plan = torch.where(m, torch.full_like(self.last_plan, -(10**9)), self.last_plan)
-    self.replan = self.replan | m
+    # in place: the kernels hold Warp views of these tensors
+    self.blacklist.masked_fill_(m[:, None, None], False)
+    self.goal.masked_fill_(m[:, None], -1)
+    self.anchor.copy_(torch.where(m[:, None], env.est_pose[:, :2].to(self.device, torch.float32), self.anchor))
+    for t in (self.since_progress, self.no_frontier, self.lost_steps):
+      t.masked_fill_(m, 0)
+    self.has_frontier.masked_fill_(m, False)
+    self.finished.masked_fill_(m, False)
+    self.born.masked_fill_(m, self.t)
+    self.last_plan.masked_fill_(m, -(10**9))
+    self.replan.masked_fill_(m, True)
     if self.legacy:
       self.field[m] = math.inf
     else:
@@ -434,21 +686,20 @@ class FrontierAgent:
     lo = torch.full(free.shape, math.nan, device=self.device)
     return lo.masked_fill(free, -math.inf).masked_fill(occ, math.inf)
 
+  def _launch(self, kernel, dim, inputs) -> None:
+    wp.launch(kernel, dim=dim, inputs=inputs, device=self._wdev, stream=self._stream)
+
   def _plan(self, env, cells: torch.Tensor, need: torch.Tensor) -> None:
     """Replans the ``need`` worlds (the others keep their field, cost, goal and frontier flag)."""
     has = self.planner.plan(self._logodds(env), cells, self.blacklist, need)
-    self._finish_plan(cells, need, has)
+    self._finish_plan(need, has)
 
-  def _finish_plan(self, cells: torch.Tensor, need: torch.Tensor, has: torch.Tensor) -> None:
-    self.has_frontier = torch.where(need, has, self.has_frontier)
-    # goal of each world: follow the descent from the robot to its end
-    goal = self._descend(self._start_cells(cells), 4 * (self.h + self.w))
-    goal = torch.where(has[:, None], goal, torch.full_like(goal, -1))
-    self.goal = torch.where(need[:, None], goal, self.goal)
-    self.last_plan = torch.where(need, torch.full_like(self.last_plan, self.t), self.last_plan)
-    self.replan = self.replan & ~need
-    self._plans += need.any()
-    self._world_plans += need.sum()
+  def _finish_plan(self, need: torch.Tensor, has: torch.Tensor) -> None:
+    W = self._wp
+    self._counts[:1] += self._any
+    inputs = [wp.from_torch(self.field), wp.from_torch(self.cost), W["cells"], wp.from_torch(need), wp.from_torch(has.contiguous())]
+    inputs += [self.t, 4 * (self.h + self.w), W["has_frontier"], W["goal"], W["last_plan"], W["replan"], W["_counts"]]
+    self._launch(_finish_kernel, self.n, inputs)
 
   def _plan_legacy(self, env, cells: torch.Tensor) -> None:
     """The original plan of every world at once (``FrontierConfig.planner='legacy'``)."""
@@ -462,7 +713,7 @@ class FrontierAgent:
     cost = self.res * (1.0 + cfg.soft_cost * soft / max(len(self.soft_ks), 1))  # metres per cell crossed
     trav = free & ~lethal
     cost = torch.where(trav, cost, torch.full_like(cost, math.inf))
-    near = self._near_robot(cells, cfg.goal_radius)
+    near = self._near_robot(cells.long(), cfg.goal_radius)
     frontier = trav & ~self.blacklist & ~near & (F.max_pool2d(unknown.float()[:, None], 3, stride=1, padding=1)[:, 0] > 0)
     fr = frontier.cpu().numpy()
     structure = np.zeros((3, 3, 3), dtype=bool)
@@ -479,7 +730,7 @@ class FrontierAgent:
       src = torch.from_numpy(src_np).to(self.device)
     self.field = wavefront(src, cost, method="sweep")
     self.cost = cost
-    self._finish_plan(cells, torch.ones(self.n, dtype=torch.bool, device=self.device), torch.isfinite(src).flatten(1).any(1))
+    self._finish_plan(self._all, torch.isfinite(src).flatten(1).any(1))
 
   def _near_robot(self, cells: torch.Tensor, radius: float) -> torch.Tensor:
     """(N, h, w) cells within ``radius`` (m) of each world's robot cell."""
@@ -488,107 +739,37 @@ class FrontierAgent:
     r = radius / self.res
     return ((yy - cells[:, 0].view(-1, 1, 1)) ** 2 + (xx - cells[:, 1].view(-1, 1, 1)) ** 2) <= r * r
 
-  def _start_cells(self, cells: torch.Tensor) -> torch.Tensor:
-    """The robot's cell, or the nearest cell with a finite field within 4 cells; (-1, -1) if none."""
-    ar = torch.arange(self.n, device=self.device)
-    r = (cells[:, :1] + self._near_dy[None]).clamp(0, self.h - 1)
-    c = (cells[:, 1:] + self._near_dx[None]).clamp(0, self.w - 1)
-    vals = self.field[ar[:, None], r, c]
-    d2 = torch.where(torch.isfinite(vals), self._near_off_d2[None].expand_as(vals), torch.full_like(vals, math.inf))
-    k = d2.argmin(1)
-    ok = torch.isfinite(d2.gather(1, k[:, None])[:, 0])
-    out = torch.stack([r.gather(1, k[:, None])[:, 0], c.gather(1, k[:, None])[:, 0]], dim=-1)
-    return torch.where(ok[:, None], out, torch.full_like(out, -1))
-
-  def _descend(self, cells: torch.Tensor, steps: int) -> torch.Tensor:
-    """``steps`` moves along the field's steepest descent (8-neighbourhood, path cost included)."""
-    return descend(self.field, self.cost, cells, steps)
-
   # --- acting -----------------------------------------------------------------------------------
 
-  def _cells(self, xy: torch.Tensor) -> torch.Tensor:
-    c = torch.floor((xy[:, 0] - self.origin[0]) / self.res).long()
-    r = torch.floor((xy[:, 1] - self.origin[1]) / self.res).long()
-    return torch.stack([r.clamp(0, self.h - 1), c.clamp(0, self.w - 1)], dim=-1)
-
-  def _centre(self, cells: torch.Tensor) -> torch.Tensor:
-    return torch.stack([self.origin[0] + (cells[:, 1].float() + 0.5) * self.res, self.origin[1] + (cells[:, 0].float() + 0.5) * self.res], dim=-1)
-
   def act(self, env) -> torch.Tensor:
+    """(N, 2) commands (v, w): the plans due (``_need_kernel``, then the planner for those worlds),
+    then one ``_step_kernel`` launch for the rest. Host syncs on CUDA: one per step to skip the
+    planner when no world plans, and one per sweeping round (``GridPlanner.wavefront``); none with
+    planner='dijkstra', whose masked kernels then launch at every step (on the CPU a sync costs
+    nothing)."""
     cfg = self.cfg
-    pose = env.est_pose.to(self.device, torch.float32)
-    cells = self._cells(pose[:, :2])
-    # a world plans at the first two steps of its episode (the second: its first map), when due and
-    # after reaching or giving up its goal
-    need = self.replan | (self.t - self.last_plan >= cfg.replan_every) | (self.t - self.born <= 1)
-    if self.legacy:
-      if bool(need.any()):
-        self._plan_legacy(env, cells)
-    else:
-      need = need & ~self.finished
-      # the CPU checks for free; on CUDA only the sweeping wavefront syncs (its rounds check anyway)
-      if not ((self.device.type != "cuda" or self.planner.method == "sweep") and not bool(need.any())):
-        self._plan(env, cells, need)
-    start = self._start_cells(cells)
-    look = self._descend(start, max(1, int(round(cfg.lookahead / self.res))))
-    found = start[:, 0] >= 0
-    goal_xy = self._centre(self.goal.clamp_min(0))
-    near_goal = (self.goal[:, 0] >= 0) & ((goal_xy - pose[:, :2]).norm(dim=1) < cfg.goal_radius)
-    reached = found & ((look == start).all(1) | near_goal)
-    # progress: the robot must get 0.3 m away from where it last was within stuck_steps
-    moved = (pose[:, :2] - self.anchor).norm(dim=1) > 0.3
-    self.anchor = torch.where(moved[:, None], pose[:, :2], self.anchor)
-    self.since_progress = torch.where(moved, torch.zeros_like(self.since_progress), self.since_progress + 1)
-    stuck = found & (self.since_progress > cfg.stuck_steps) & (self.goal[:, 0] >= 0)
-    self.no_frontier = torch.where(self.has_frontier, torch.zeros_like(self.no_frontier), self.no_frontier + 1)
-    self.lost_steps = torch.where(found, torch.zeros_like(self.lost_steps), self.lost_steps + 1)
-    self._give_up(stuck)
-    self.replan = self.replan | reached | stuck
-
-    cmd = self._pursue(pose, self._centre(look), env.sim.ranges)
-    spin = torch.stack([torch.zeros(self.n, device=self.device), torch.full((self.n,), cfg.w_max, device=self.device)], dim=-1)
-    idle = torch.zeros_like(cmd)
-    lost = ~found | reached
-    cmd = torch.where(lost[:, None], spin, cmd)
-    done = (self.no_frontier > cfg.spin_steps) | (self.lost_steps > cfg.spin_steps)
-    self.finished |= done
-    cmd = torch.where(self.finished[:, None], idle, cmd)
+    W = self._wp
+    pose = env.est_pose.to(self.device, torch.float32).contiguous()
+    wpose = wp.from_torch(pose)
+    self._any.zero_()
+    inputs = [wpose, self._params, self.h, self.w, self.t, cfg.replan_every, 0 if self.legacy else 1]
+    inputs += [W["replan"], W["last_plan"], W["born"], W["finished"], W["cells"], W["need"], W["_any"]]
+    self._launch(_need_kernel, self.n, inputs)
+    # skip the planner when no world plans: free on the CPU, a sync on CUDA (where the sweeping
+    # wavefront syncs every round anyway; Dijkstra on CUDA launches its masked kernels instead)
+    check = self.legacy or self.device.type != "cuda" or self.planner.method == "sweep"
+    if not check or bool(self._any[0]):
+      if self.legacy:
+        self._plan_legacy(env, self.cells)
+      else:
+        self._plan(env, self.cells, self.need)
+    ranges = env.sim.ranges.to(self.device, torch.float32).contiguous()
+    inputs = [wpose, W["cells"], wp.from_torch(self.field), wp.from_torch(self.cost), wp.from_torch(ranges), W["_beam_cos"], W["_beam_sin"]]
+    inputs += [self._params, W["goal"], W["anchor"], W["since_progress"], W["no_frontier"], W["lost_steps"], W["has_frontier"]]
+    inputs += [W["finished"], W["replan"], W["blacklist"], W["cmd"]]
+    self._launch(_step_kernel, self.n, inputs)
     self.t += 1
-    return cmd
-
-  def _give_up(self, stuck: torch.Tensor) -> None:
-    """Excludes a disk of ``blacklist_radius`` around the goal of the ``stuck`` worlds (no host sync)."""
-    mark_disk(self.blacklist, self.goal, self._blacklist_d2, stuck)
-    self.since_progress = torch.where(stuck, torch.zeros_like(self.since_progress), self.since_progress)
-
-  def _pursue(self, pose: torch.Tensor, target: torch.Tensor, ranges: torch.Tensor) -> torch.Tensor:
-    """Pure pursuit towards ``target`` (N, 2) within the action box, with a lidar safety layer."""
-    cfg = self.cfg
-    c, s = torch.cos(pose[:, 2]), torch.sin(pose[:, 2])
-    d = target - pose[:, :2]
-    lx, ly = c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]
-    alpha = torch.atan2(ly, lx)
-    dist = torch.hypot(lx, ly).clamp_min(1e-3)
-    v = cfg.v_max * (1.0 - alpha.abs() / cfg.turn_in_place).clamp(0.0, 1.0)
-    kappa = 2.0 * torch.sin(alpha) / dist  # pure pursuit: the arc through the lookahead point
-    v = torch.minimum(v, cfg.w_max / kappa.abs().clamp_min(1e-6))
-    # w = v kappa, but at least heading_gain * alpha so that slow motion still turns
-    w = torch.sign(alpha) * torch.maximum((v * kappa).abs(), cfg.heading_gain * alpha.abs())
-    w = w.clamp(-cfg.w_max, cfg.w_max)
-    in_place = alpha.abs() >= cfg.turn_in_place
-    w = torch.where(in_place, cfg.w_max * torch.sign(alpha), w)
-    # lidar safety: obstacle points in the robot frame, inside the swept width ahead
-    r = ranges.to(self.device, torch.float32)
-    hit = r < self._max_range - 1e-3
-    px = self._mount[0] + r * self._beam_cos[None]
-    py = self._mount[1] + r * self._beam_sin[None]
-    ahead = hit & (py.abs() < 0.16) & (px > 0.0)
-    front = torch.where(ahead, px - 0.04, torch.full_like(px, math.inf)).min(1).values  # clearance from the bumper
-    scale = ((front - cfg.stop_distance) / (cfg.slow_distance - cfg.stop_distance)).clamp(0.0, 1.0)
-    v = torch.minimum(v, cfg.v_max * scale)
-    blocked = front < cfg.stop_distance
-    w = torch.where(blocked & (w.abs() < 0.3 * cfg.w_max), cfg.w_max * torch.where(alpha >= 0, 1.0, -1.0), w)
-    return torch.stack([v.clamp(0.0, cfg.v_max), w.clamp(-cfg.w_max, cfg.w_max)], dim=-1)
+    return self.cmd.clone()
 
 
 def make_agent(spec: str, device: str | torch.device = "cpu", seed: int = 0, frontier: FrontierConfig = FrontierConfig(), stochastic: bool = False):

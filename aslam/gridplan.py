@@ -44,6 +44,8 @@ __all__ = [
   "wavefront",
   "wavefront_reference",
   "descend",
+  "descend_from",
+  "nearest_reached",
   "mark_disk",
   "resolve_method",
 ]
@@ -88,25 +90,53 @@ def resolve_method(method: str, device: torch.device) -> str:
 # --- known box -------------------------------------------------------------------------------------
 
 
+@wp.func
+def _known(v: float, ft: float, ot: float) -> bool:
+  return v < -ft or v > ot
+
+
 @wp.kernel
 def _known_box_kernel(lo: wp.array3d[float], ft: float, ot: float, need: wp.array[wp.bool], block: int, box: wp.array2d[int]):
-  """box[e] = (i0, i1, j0, j1), grown to hold every known cell of row i, columns of block b."""
+  """Grows box[e] = (i0, i1, j0, j1) to hold every known cell of row i in the columns of block b.
+  Cells inside the box are skipped (the box only grows: a box read while other threads grow it
+  still holds what it held), and each scan stops at the first known cell from either end."""
   e, i, b = wp.tid()
   if not need[e]:
     return
-  w = lo.shape[2]
+  ja = b * block
+  jb = wp.min(lo.shape[2], (b + 1) * block)
+  i0 = box[e, 0]
+  i1 = box[e, 1]
+  j0 = box[e, 2]
+  j1 = box[e, 3]
+  inside = i >= i0 and i <= i1
+  lo_end = jb
+  hi_end = ja
+  if inside:  # the row is covered: only cells left of j0 or right of j1 can grow the box
+    lo_end = wp.min(jb, j0)
+    hi_end = wp.max(ja, j1 + 1)
   first = int(-1)
+  j = ja
+  while j < lo_end:
+    if _known(lo[e, i, j], ft, ot):
+      first = j
+      j = lo_end
+    j += 1
   last = int(-1)
-  for j in range(b * block, wp.min(w, (b + 1) * block)):
-    v = lo[e, i, j]
-    if v < -ft or v > ot:
-      if first < 0:
-        first = j
+  j = jb - 1
+  if not inside and first < 0:  # an unknown row outside the box
+    j = -1
+  while j >= wp.max(hi_end, first):
+    if _known(lo[e, i, j], ft, ot):
       last = j
-  if last >= 0:
+      j = -1
+    j -= 1
+  if first >= 0 or last >= 0:
     wp.atomic_min(box, e, 0, i)
     wp.atomic_max(box, e, 1, i)
+  if first >= 0:
     wp.atomic_min(box, e, 2, first)
+  if last >= 0:
     wp.atomic_max(box, e, 3, last)
 
 
@@ -547,26 +577,53 @@ def _dijkstra_kernel(
 # --- descent and disks -----------------------------------------------------------------------------
 
 
+@wp.func
+def descend_from(field: wp.array3d[float], cost: wp.array3d[float], e: int, i0: int, j0: int, steps: int):
+  """The cell reached from (i0, j0) after up to ``steps`` moves down the steepest descent of
+  ``field`` (path cost included: ``_best_neighbour``); (i0, j0) itself if i0 < 0."""
+  i = i0
+  j = j0
+  if i >= 0:
+    h = field.shape[1]
+    w = field.shape[2]
+    for _ in range(steps):
+      here = field[e, i, j]
+      best, bi, bj = _best_neighbour(field, e, i, j, h, w, cost[e, i, j])
+      if not (field[e, bi, bj] < here - 1.0e-6):
+        break
+      i = bi
+      j = bj
+  return i, j
+
+
+@wp.func
+def nearest_reached(field: wp.array3d[float], e: int, i: int, j: int, r: int):
+  """The cell of finite ``field`` nearest to (i, j) in the (2 r + 1)^2 window around it (offsets
+  clamped to the grid; squared offset distance, the first in row-major order on ties); (-1, -1)
+  if there is none."""
+  h = field.shape[1]
+  w = field.shape[2]
+  best = int(_BIG)
+  bi = int(-1)
+  bj = int(-1)
+  for dy in range(-r, r + 1):
+    for dx in range(-r, r + 1):
+      y = wp.clamp(i + dy, 0, h - 1)
+      x = wp.clamp(j + dx, 0, w - 1)
+      if wp.isfinite(field[e, y, x]):
+        d2 = dy * dy + dx * dx
+        if d2 < best:
+          best = d2
+          bi = y
+          bj = x
+  return bi, bj
+
+
 @wp.kernel
 def _descend_kernel(field: wp.array3d[float], cost: wp.array3d[float], steps: int, start: wp.array2d[int], out: wp.array2d[int]):
   """Follows the steepest descent of ``field`` (path cost included) for up to ``steps`` moves."""
   e = wp.tid()
-  i = start[e, 0]
-  j = start[e, 1]
-  out[e, 0] = i
-  out[e, 1] = j
-  if i < 0:
-    return
-  h = field.shape[1]
-  w = field.shape[2]
-  for _ in range(steps):
-    here = field[e, i, j]
-    best, bi, bj = _best_neighbour(field, e, i, j, h, w, cost[e, i, j])
-    bv = field[e, bi, bj]
-    if not (bv < here - 1.0e-6):
-      break
-    i = bi
-    j = bj
+  i, j = descend_from(field, cost, e, start[e, 0], start[e, 1], steps)
   out[e, 0] = i
   out[e, 1] = j
 

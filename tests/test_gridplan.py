@@ -190,6 +190,13 @@ def test_planner_matches_the_original_pipeline(method, block):
   # the known box of a planned world holds every known cell
   known = torch.nonzero((lo[0] < -0.3) | (lo[0] > 0.5))
   assert pl.box[0].tolist() == [int(known[:, 0].min()), int(known[:, 0].max()), int(known[:, 1].min()), int(known[:, 1].max())]
+  # the box grows: a known cell in a row of the box right of it, and one outside every row of it
+  lo2 = lo.clone()
+  lo2[0, int(pl.box[0, 0]) + 1, w - 1], lo2[0, h - 1, 0] = 2.0, -1.0
+  pl.plan(lo2, cells, blocked, torch.tensor([True, False, False]))
+  known = torch.nonzero((lo2[0] < -0.3) | (lo2[0] > 0.5))
+  assert pl.box[0].tolist() == [int(known[:, 0].min()), int(known[:, 0].max()), int(known[:, 1].min()), int(known[:, 1].max())]
+  pl.plan(lo, cells, blocked, torch.tensor([True, False, True]))
   # replanning world 1 alone leaves worlds 0 and 2 as they were
   before = pl.field.clone()
   pl.plan(lo, cells, blocked, torch.tensor([False, True, False]))

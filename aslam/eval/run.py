@@ -40,7 +40,7 @@ from aslam.sim.randomize import RandomizationConfig
 from aslam.slam import MapBackend
 from aslam.uncertainty import UncertaintyConfig, u_fixed
 
-__all__ = ["EvalOptions", "SceneResult", "eval_env_config", "evaluate_scene", "select_runs", "eval", "METRICS"]
+__all__ = ["EvalOptions", "SceneResult", "eval_env_config", "eval_env", "evaluate_scene", "select_runs", "eval", "METRICS"]
 
 METRICS: dict[str, tuple[str, str, str]] = {
   "cells": ("unique visited cells (0.10 m, ground truth)", "max", "{:.0f}"),
@@ -212,6 +212,40 @@ def spawn_starts(env: ActiveSlamEnv, runs: int, seed: int) -> np.ndarray:
   return pool[idx].astype(np.float64)
 
 
+def eval_env(
+  base: EnvConfig, scene: str, opts: EvalOptions, starts: np.ndarray | None = None, blocks: int = 1
+) -> tuple[ActiveSlamEnv, Any, np.ndarray, EvalOptions]:
+  """The evaluation's environment for an agent whose environment is ``base``, reset to its spawn
+  poses: (env, free-space raster, starts (all worlds, 3), options with the number of runs settled).
+  ``starts`` fixes the spawn poses; procedural scenes have one run per layout; ``blocks`` as in
+  ``evaluate_scene``."""
+  from aslam.warp_util import default_device
+
+  require_int("blocks", blocks)
+  device = opts.device or default_device()
+  procedural = is_procedural(scene)
+  if procedural:  # one run per layout, world i = layout i, each measured against its own raster
+    from aslam.eval.procedural import procedural_rasters, procedural_starts
+    from aslam.sim.layouts import LayoutPoolConfig, bank_from_scene
+
+    layouts = bank_from_scene(scene, LayoutPoolConfig()).layouts
+    raster = procedural_rasters(layouts, opts.raster)
+    opts = dataclasses.replace(opts, runs=len(layouts))
+    if blocks > 1:
+      raster = dataclasses.replace(raster, free=np.tile(raster.free, (blocks, 1, 1)), names=raster.names * blocks)
+  else:
+    raster = scene_raster(scene, opts.raster)
+  runs = opts.runs if opts.runs is not None else default_runs(device)
+  env = ActiveSlamEnv(eval_env_config(base, scene, raster, dataclasses.replace(opts, runs=runs * blocks), device))
+  if procedural:
+    pstarts = procedural_starts(env, opts.seed)  # world i: layout i % L (so every block shows the L layouts in order)
+    starts = np.tile(pstarts[:runs], (blocks, 1)) if starts is None else starts
+  elif starts is None:
+    starts = np.tile(spawn_starts(env, runs, opts.seed), (blocks, 1))
+  env.reset(poses=torch.as_tensor(starts, dtype=torch.float32, device=env.device))
+  return env, raster, starts, dataclasses.replace(opts, runs=runs)
+
+
 def evaluate_scene(
   agent,
   scene: str,
@@ -236,32 +270,8 @@ def evaluate_scene(
   """
   label = label or agent.name
   scene_label = scene_label or Path(str(scene)).stem
-  from aslam.warp_util import default_device
-
-  require_int("blocks", blocks)
-  device = opts.device or default_device()
-  procedural = is_procedural(scene)
-  if procedural:  # one run per layout, world i = layout i, each measured against its own raster
-    from aslam.eval.procedural import procedural_rasters, procedural_starts
-    from aslam.sim.layouts import LayoutPoolConfig, bank_from_scene
-
-    layouts = bank_from_scene(scene, LayoutPoolConfig()).layouts
-    raster = procedural_rasters(layouts, opts.raster)
-    opts = dataclasses.replace(opts, runs=len(layouts))
-    if blocks > 1:
-      raster = dataclasses.replace(raster, free=np.tile(raster.free, (blocks, 1, 1)), names=raster.names * blocks)
-  else:
-    raster = scene_raster(scene, opts.raster)
-  base = opts.runs if opts.runs is not None else default_runs(device)
-  cfg = eval_env_config(agent.base_env_config(), scene, raster, dataclasses.replace(opts, runs=base * blocks), device)
-  env = ActiveSlamEnv(cfg)
+  env, raster, starts, opts = eval_env(agent.base_env_config(), scene, opts, starts, blocks)
   sim, dev, n, steps = env.sim, env.device, env.num_envs, opts.steps
-  if procedural:
-    pstarts = procedural_starts(env, opts.seed)  # world i: layout i % L (so every block shows the L layouts in order)
-    starts = np.tile(pstarts[:base], (blocks, 1)) if starts is None else starts
-  elif starts is None:
-    starts = np.tile(spawn_starts(env, base, opts.seed), (blocks, 1))
-  env.reset(poses=torch.as_tensor(starts, dtype=torch.float32, device=dev))
   free_t = torch.as_tensor(raster.free, device=dev)
   geo = sim.lidar_geometry
   seen = SeenCells(n, raster.shape, raster.origin, raster.resolution, geo.beam_angles, geo.mount, geo.max_range, dev)

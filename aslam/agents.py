@@ -508,6 +508,8 @@ _STATE = (
   "cmd",
   "_beam_cos",
   "_beam_sin",
+  "_pose",
+  "_ranges",
 )
 """The agent's per-world state tensors, updated in place by its kernels (their Warp views are made once per reset)."""
 
@@ -644,8 +646,21 @@ class FrontierAgent:
     p.stop_distance, p.slow_distance = cfg.stop_distance, cfg.slow_distance
     p.mount_x, p.mount_y, p.max_range = float(geo.mount[0]), float(geo.mount[1]), float(geo.max_range)
     self._params = p
-    self._wp = {k: wp.from_torch(getattr(self, k)) for k in _STATE}
-    self._wdev, self._stream = wp.device_from_torch(dev), (wp.stream_from_torch(torch.cuda.current_stream(dev)) if dev.type == "cuda" else None)
+    self._pose = torch.zeros((self.n, 3), device=dev)
+    self._ranges = torch.zeros(tuple(env.sim.ranges.shape), device=dev)
+    self._wp = W = {k: wp.from_torch(getattr(self, k)) for k in _STATE}
+    self._wdev = wp.device_from_torch(dev)
+    # the two launches of every step, recorded once (a replay skips packing their arguments)
+    inputs = [W["_pose"], p, self.h, self.w, 0, cfg.replan_every, 0 if self.legacy else 1]
+    inputs += [W["replan"], W["last_plan"], W["born"], W["finished"], W["cells"], W["need"], W["_any"]]
+    self._need_cmd = wp.launch(_need_kernel, dim=self.n, inputs=inputs, device=self._wdev, record_cmd=True)
+    inputs = [W["_pose"], W["cells"], wp.from_torch(self.field), wp.from_torch(self.cost), W["_ranges"], W["_beam_cos"], W["_beam_sin"]]
+    inputs += [p, W["goal"], W["anchor"], W["since_progress"], W["no_frontier"], W["lost_steps"], W["has_frontier"]]
+    inputs += [W["finished"], W["replan"], W["blacklist"], W["cmd"]]
+    self._step_cmd = wp.launch(_step_kernel, dim=self.n, inputs=inputs, device=self._wdev, record_cmd=True)
+
+  def _stream(self):
+    return wp.stream_from_torch(torch.cuda.current_stream(self.device)) if self.device.type == "cuda" else None
 
   def _reset_worlds(self, env, env_ids: torch.Tensor) -> None:
     m = torch.as_tensor(env_ids, device=self.device)
@@ -689,7 +704,7 @@ class FrontierAgent:
     return lo.masked_fill(free, -math.inf).masked_fill(occ, math.inf)
 
   def _launch(self, kernel, dim, inputs) -> None:
-    wp.launch(kernel, dim=dim, inputs=inputs, device=self._wdev, stream=self._stream)
+    wp.launch(kernel, dim=dim, inputs=inputs, device=self._wdev, stream=self._stream())
 
   def _plan(self, env, cells: torch.Tensor, need: torch.Tensor) -> None:
     """Replans the ``need`` worlds (the others keep their field, cost, goal and frontier flag)."""
@@ -749,27 +764,22 @@ class FrontierAgent:
     planner when no world plans, and one per sweeping round (``GridPlanner.wavefront``); none with
     planner='dijkstra', whose masked kernels then launch at every step (on the CPU a sync costs
     nothing)."""
-    cfg = self.cfg
-    W = self._wp
-    pose = env.est_pose.to(self.device, torch.float32).contiguous()
-    wpose = wp.from_torch(pose)
+    self._pose.copy_(env.est_pose)
     self._any.zero_()
-    inputs = [wpose, self._params, self.h, self.w, self.t, cfg.replan_every, 0 if self.legacy else 1]
-    inputs += [W["replan"], W["last_plan"], W["born"], W["finished"], W["cells"], W["need"], W["_any"]]
-    self._launch(_need_kernel, self.n, inputs)
+    self._need_cmd.set_param_at_index(4, self.t)
+    self._need_cmd.launch(self._stream())
     # skip the planner when no world plans: free on the CPU, a sync on CUDA (where the sweeping
     # wavefront syncs every round anyway; Dijkstra on CUDA launches its masked kernels instead)
     check = self.legacy or self.device.type != "cuda" or self.planner.method == "sweep"
     if not check or bool(self._any[0]):
       if self.legacy:
         self._plan_legacy(env, self.cells)
+        self._step_cmd.set_param_at_index(2, wp.from_torch(self.field))
+        self._step_cmd.set_param_at_index(3, wp.from_torch(self.cost))
       else:
         self._plan(env, self.cells, self.need)
-    ranges = env.sim.ranges.to(self.device, torch.float32).contiguous()
-    inputs = [wpose, W["cells"], wp.from_torch(self.field), wp.from_torch(self.cost), wp.from_torch(ranges), W["_beam_cos"], W["_beam_sin"]]
-    inputs += [self._params, W["goal"], W["anchor"], W["since_progress"], W["no_frontier"], W["lost_steps"], W["has_frontier"]]
-    inputs += [W["finished"], W["replan"], W["blacklist"], W["cmd"]]
-    self._launch(_step_kernel, self.n, inputs)
+    self._ranges.copy_(env.sim.ranges)
+    self._step_cmd.launch(self._stream())
     self.t += 1
     return self.cmd.clone()
 

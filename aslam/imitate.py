@@ -56,6 +56,7 @@ from tensordict import TensorDict
 from aslam.agents import FrontierAgent, FrontierConfig
 from aslam.env import ActiveSlamEnv
 from aslam.env.config import ActionConfig, EnvConfig, action_to_command
+from aslam.env.map_obs import MapObsConfig
 from aslam.rl.checkpoint import load_checkpoint
 from aslam.rl.config import PolicyConfig, PPOConfig, RunConfig, TrainConfig, resolve, rsl_rl_cfg, to_dict
 from aslam.rl.runner import AslamRunner
@@ -125,7 +126,7 @@ class DaggerConfig:
 
 
 def _imitate_env() -> EnvConfig:
-  return EnvConfig(sim=SimConfig(scene="procedural", num_envs=None), variant="map", privileged_critic=True)
+  return EnvConfig(sim=SimConfig(scene="procedural", num_envs=None), variant="map", map_obs=MapObsConfig(frontier_hint=True), privileged_critic=True)
 
 
 @dataclass(frozen=True)
@@ -230,6 +231,23 @@ def label_rollout(env: ActiveSlamEnv, expert: FrontierAgent, actor, steps: int) 
   )
 
 
+class EnvPlanner:
+  """The expert when the env runs the frontier planner itself (``map_obs.frontier_hint``): its command
+  for the current state, planned once per step by the env (``ActiveSlamEnv.planner``), which also
+  restarts it with the env's resets; the same labels as a separate ``FrontierAgent``, at half the cost."""
+
+  def __init__(self, env: ActiveSlamEnv, cfg: FrontierConfig):
+    if cfg != env.planner.cfg:
+      raise ValueError("with --env.map-obs.frontier-hint the expert is the env's own planner: leave the --expert.* options at their defaults")
+    self.cfg = env.planner.cfg
+
+  def reset(self, env: ActiveSlamEnv, env_ids: torch.Tensor | None = None) -> None:
+    """Nothing: the env restarted its planner with its own reset."""
+
+  def act(self, env: ActiveSlamEnv) -> torch.Tensor:
+    return env.planner.cmd.clone()
+
+
 def _train_config(cfg: ImitateConfig, run_name: str) -> TrainConfig:
   run = RunConfig(log_root=cfg.log_root, run_name=run_name, save_interval=cfg.save_interval)
   return TrainConfig(run=run, env=cfg.env, policy=cfg.policy, ppo=cfg.ppo)
@@ -270,7 +288,7 @@ def imitate(cfg: Annotated[ImitateConfig, tyro.conf.arg(name="")]) -> Path:
     print(f"resumed the DAgger of {run_dir} after iteration {first}")
   groups = list(actor.obs_groups) + list(actor.obs_groups_2d)
   opt = torch.optim.Adam(actor.parameters(), lr=d.learning_rate)
-  expert = FrontierAgent(cfg.expert)
+  expert = FrontierAgent(cfg.expert) if env.planner is None else EnvPlanner(env, cfg.expert)
   action = tcfg.env.action
   dev, n = env.device, env.num_envs
   gen = torch.Generator(device=dev)

@@ -141,8 +141,10 @@ class EnvConfig:
 
 
 def obs_dim(cfg: EnvConfig) -> int:
-  """Size of the 'policy' observation: n_beams + yaw (+ U in the uncertainty variant)."""
-  return cfg.sim.lidar.n_beams + 1 + int(cfg.use_uncertainty)
+  """Size of the 'policy' observation: n_beams + yaw (+ U in the uncertainty and map variants) (+ the
+  frontier planner's hint in the map variant with ``map_obs.frontier_hint``)."""
+  hint = 5 if cfg.use_map and cfg.map_obs.frontier_hint else 0  # aslam.env.frontier.HINT_DIM
+  return cfg.sim.lidar.n_beams + 1 + int(cfg.use_uncertainty) + hint
 
 
 def map_obs_shape(cfg: EnvConfig) -> tuple[int, int, int] | None:

@@ -34,6 +34,7 @@ from rsl_rl.env import VecEnv
 from tensordict import TensorDict
 
 from aslam.env.config import EnvConfig, action_to_command, obs_dim
+from aslam.env.frontier import FrontierAgent, FrontierConfig
 from aslam.env.map_obs import VisitedGrid, map_crops
 from aslam.env.visited import VisitedCells
 from aslam.reward import REWARD_TERMS, cell_increment, compute_reward
@@ -140,6 +141,11 @@ class ActiveSlamEnv(VecEnv):
       if not isinstance(self.slam, MapBackend):
         raise ValueError(f"variant 'map' needs a SLAM backend with a log-odds map (the Warp SLAM), got {type(self.slam).__name__}")
       self.est_visited = VisitedGrid(n, tuple(self.slam.logodds.shape[1:]), tuple(self.slam.grid_origin), self.slam.resolution, dev)
+    self.planner: FrontierAgent | None = None
+    """With ``map_obs.frontier_hint``: the frontier explorer run as a planner on the robot's own SLAM map
+    at every step; its ``hint`` ends the policy observation and its ``cmd`` is what it would command."""
+    if cfg.use_map and cfg.map_obs.frontier_hint:
+      self.planner = FrontierAgent(FrontierConfig())
 
     # per-env state, allocated once
     self.episode_length_buf = torch.zeros(n, dtype=torch.long, device=dev)
@@ -184,6 +190,9 @@ class ActiveSlamEnv(VecEnv):
     self.on_iteration(0)
     if start_from_sim:  # the episodes start where the sim's robots stand: no spawn draw, no sim reset
       self._reset_masked(self._all, self.sim.pose.clone(), reset_sim=False)
+      if self.planner is not None:
+        self.planner.reset(self)
+        self.planner.act(self)
       self._obs = self._observe()
     else:
       self.reset()
@@ -279,6 +288,10 @@ class ActiveSlamEnv(VecEnv):
       t = self.tick("reward", t)
     if cfg.auto_reset:
       self._reset_masked(done)
+    if self.planner is not None:
+      if cfg.auto_reset:
+        self.planner.reset(self, done)
+      self.planner.act(self)
     self._obs = self._observe()
     if prof:
       self.tick("reset_obs", t)
@@ -331,6 +344,9 @@ class ActiveSlamEnv(VecEnv):
       full = self.sample_spawn(self.num_envs)
       full[mask] = torch.as_tensor(poses, dtype=torch.float32, device=self.device).reshape(-1, 3)
     self._reset_masked(mask, full)
+    if self.planner is not None:
+      self.planner.reset(self, None if env_ids is None else mask)
+      self.planner.act(self)
     self._obs = self._observe()
     return self._obs
 
@@ -369,6 +385,8 @@ class ActiveSlamEnv(VecEnv):
     """A fresh TensorDict (rsl-rl keeps a reference to it across the next step)."""
     sim = self.sim
     groups = {"policy": policy_observation(sim.ranges, sim.imu[:, 0], self.u if self.cfg.use_uncertainty else None)}
+    if self.planner is not None:
+      groups["policy"] = torch.cat([groups["policy"], self.planner.hint], dim=-1)
     if self.est_visited is not None:
       self.est_visited.mark(self.est_pose)
       slam = self.slam

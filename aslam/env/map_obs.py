@@ -59,6 +59,12 @@ class MapObsConfig:
   """A SLAM cell is occupied when its log-odds is above occupied_threshold; unknown otherwise."""
   visited: bool = True
   """Add the visited channel (the SLAM cells the estimated position passed through)."""
+  frontier_hint: bool = False
+  """Append the frontier planner's view to the 1D ``policy`` observation (``aslam.env.frontier.HINT_DIM``
+  values: the bearing and distance of its lookahead point in the robot's estimated frame, or that it
+  turns in place, or that it has finished). The env then runs ``FrontierAgent`` as a planner on the
+  robot's own SLAM map at every step: a hierarchy in which the planner picks the frontier and the
+  path, and the policy drives (docs/imitation.md)."""
 
   def __post_init__(self) -> None:
     if not 4 <= self.size <= 256:

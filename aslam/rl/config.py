@@ -294,6 +294,8 @@ def rsl_rl_cfg(cfg: TrainConfig, privileged: bool) -> dict[str, Any]:
   f = cfg.fast
   if cfg.env.use_map and (f.sync_free_update or f.graph_policy):
     raise ValueError("fast.sync_free_update and fast.graph_policy do not support the map variant's 2D observations yet")
+  if cfg.env.use_map and cfg.env.map_obs.frontier_hint and f.graph_env:
+    raise ValueError("fast.graph_env cannot capture the env step with map_obs.frontier_hint: the frontier planner reads the device from the host")
   algorithm: dict[str, Any] = {"class_name": "PPO"}
   if f.sync_free_update or f.graph_policy:
     algorithm = {"class_name": "aslam.rl.fast:FastPPO", "sync_free_update": f.sync_free_update, "packed_gru": f.packed_gru}

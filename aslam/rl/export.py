@@ -241,15 +241,17 @@ def map_obs_from_meta(meta: Any, where: str = "policy.json") -> MapObsConfig:
   if not isinstance(m, dict):
     raise ValueError(f"{where}: map_obs must be an object of MapObsConfig's fields (is this a map-variant export?)")
   fields = [f.name for f in dataclasses.fields(MapObsConfig)]
+  optional = {"frontier_hint": False}  # added later: an export written before it has none
+  m = {**optional, **m}
   unknown, missing = sorted(set(m) - set(fields)), [f for f in fields if f not in m]
   if unknown or missing:
     raise ValueError(f"{where}: map_obs has unknown fields {unknown} / lacks {missing}")
   kwargs: dict[str, Any] = {}
   for name in fields:
     v = m[name]
-    if name == "visited":
+    if name in ("visited", "frontier_hint"):
       if not isinstance(v, bool):
-        raise ValueError(f"{where}: map_obs.visited must be true or false, got {v!r}")
+        raise ValueError(f"{where}: map_obs.{name} must be true or false, got {v!r}")
       kwargs[name] = v
     elif name in ("size", "fine_supersample", "coarse_supersample"):
       low, high = _MAP_BOUNDS[name]
@@ -383,6 +385,8 @@ def export(
       written["slim"] = str(out / "policy.pt")
     n_beams = cfg.env.sim.lidar.n_beams
     layout = [f"range_{i}" for i in range(n_beams)] + ["yaw"] + (["U"] if cfg.env.use_uncertainty else [])
+    if cfg.env.use_map and cfg.env.map_obs.frontier_hint:  # the frontier planner's view (aslam.env.frontier.FrontierAgent.hint)
+      layout += ["plan_cos", "plan_sin", "plan_dist", "plan_turning", "plan_finished"]
     inputs: dict[str, Any] = {"obs": ["batch", model.obs_dim], "h_in": [model.num_layers, "batch", model.hidden_size]}
     if is_map:
       inputs = {"obs": inputs["obs"], "map": ["batch", *model.map_shape], "h_in": inputs["h_in"]}

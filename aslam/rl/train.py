@@ -70,6 +70,8 @@ def _check_compatible(ckpt: Path, cfg: TrainConfig) -> None:
   old = from_dict(TrainConfig, saved)
   if old.variant != cfg.variant:
     raise ValueError(f"{ckpt} was trained with variant={old.variant!r}, this run has {cfg.variant!r}: pass --variant {old.variant}")
+  if old.env.use_map and old.env.map_obs != cfg.env.map_obs:
+    raise ValueError(f"{ckpt} was trained with other map observations (map_obs: {old.env.map_obs}); pass the same --env.map-obs.* settings")
   if old.policy != cfg.policy or old.env.privileged_critic != cfg.env.privileged_critic:
     raise ValueError(
       f"{ckpt} has another policy architecture (policy: {old.policy}, privileged_critic: {old.env.privileged_critic}); pass the same settings"

@@ -16,7 +16,11 @@ Every tick (``rate``, 10 Hz = the training's control period) with a new scan:
 3. the observation [ranges, yaw, U] (``aslam.env.env.policy_observation``; yaw = odometry yaw +
    ``yaw_offset``, the TurtleBot3's odometry yaw comes from its IMU) -> the policy -> (v, w),
    limited to ``max_linear`` / ``max_angular``; v = 0 while a reading within
-   ``stop_half_angle`` of the heading is closer than ``stop_distance`` (it may still turn);
+   ``stop_half_angle`` of the heading is closer than ``stop_distance`` (it may still turn).
+   A map-variant policy also takes the egocentric crops of this node's own SLAM map, built as the
+   training env builds them (``ActiveSlamEnv._observe``): the SLAM pose estimate marks its cell in
+   the node's ``VisitedGrid`` (cleared whenever the SLAM is reset), then
+   ``aslam.env.map_obs.map_crops(logodds, grid_origin, resolution, pose, policy.map_obs, visited)``;
 4. publishes /cmd_vel, /pose (PoseWithCovarianceStamped in the map frame, covariance converted
    by ``convert.pose_covariance_ros``), map -> odom on /tf and, every ``map_every`` scans, /map
    (OccupancyGrid, transient local). Ticks without a new scan repeat the last command.
@@ -221,6 +225,12 @@ class ExploreNode:
     """Known cells of the last published map."""
     self.pose = None
     """Last SLAM pose (x, y, yaw) in the map frame."""
+    self._visited = None
+    """A map policy: the cells the SLAM's pose estimate passed through (``aslam.env.map_obs.VisitedGrid``, one env)."""
+    self.crops: torch.Tensor | None = None
+    self._planner = None
+    """A map policy with the frontier hint: (FrontierAgent, _PlannerView) on this node's SLAM."""
+    """A map policy: the (1, C, S, S) uint8 crops of the last control step (``map_crops``)."""
     self._warm_up()
 
   # --- set-up -----------------------------------------------------------------------------
@@ -239,13 +249,55 @@ class ExploreNode:
       scfg, num_envs=1, beam_angles=self.resampler.angles, lidar_mount=self.mount, min_range=lid.min_range, max_range=lid.max_range, device="cpu"
     )
 
+  def _new_visited(self, slam):
+    """A map policy: an empty visited grid on ``slam``'s grid (None for a paper policy)."""
+    if self.policy.map_obs is None:
+      return None
+    from aslam.env.map_obs import VisitedGrid
+
+    return VisitedGrid(1, tuple(slam.logodds.shape[1:]), tuple(slam.grid_origin), slam.resolution, torch.device("cpu"))
+
+  def _new_planner(self, slam):
+    """A map policy trained with ``map_obs.frontier_hint``: the frontier planner on this node's own SLAM
+    (``aslam.env.frontier.FrontierAgent``, as the training env runs it), None otherwise."""
+    if self.policy.map_obs is None or not self.policy.map_obs.frontier_hint:
+      return None
+    from aslam.env.frontier import FrontierAgent, FrontierConfig
+
+    view = _PlannerView(slam, self.resampler.angles, self.mount, self.policy.lidar)
+    planner = FrontierAgent(FrontierConfig())
+    planner.reset(view)
+    return planner, view
+
+  def plan_hint(self, scan: np.ndarray, pose: np.ndarray) -> torch.Tensor:
+    """(1, HINT_DIM) the planner's view after one planning step on the SLAM's map at ``pose`` with ``scan``."""
+    planner, view = self._planner
+    view.set(scan, pose)
+    planner.act(view)
+    return planner.hint.clone()
+
+  def map_input(self, slam, visited, pose: np.ndarray) -> torch.Tensor:
+    """The map policy's crops (1, C, S, S) uint8 of ``slam``'s map at ``pose`` (x, y, yaw): marks the pose's cell
+    in ``visited``, then ``map_crops``, as ``ActiveSlamEnv._observe`` does in training."""
+    from aslam.env.map_obs import map_crops
+
+    est = torch.as_tensor(np.asarray(pose, dtype=np.float64), dtype=torch.float32).reshape(1, 3)
+    visited.mark(est)
+    return map_crops(slam.logodds, slam.grid_origin, slam.resolution, est, self.policy.map_obs, visited.cells)
+
   def _warm_up(self) -> None:
-    """Loads the SLAM's kernels and runs the policy once, before any message is handled."""
+    """Loads the SLAM's kernels and runs the policy once (with crops, for a map policy), before any message is handled."""
     slam = self._make_slam(None)
     lid = self.policy.lidar
-    slam.step(torch.full((1, lid.n_beams), lid.max_range), torch.zeros(1, 3))
+    p, _ = slam.step(torch.full((1, lid.n_beams), lid.max_range), torch.zeros(1, 3))
+    visited = self._new_visited(slam)
+    crops = None if visited is None else self.map_input(slam, visited, p[0].numpy())
+    self._planner = self._new_planner(slam)
+    if self._planner is not None:
+      self.plan_hint(np.full(lid.n_beams, lid.max_range, np.float32), p[0].numpy())
+    self._planner = None
     self.policy.reset()
-    self.policy.step(np.zeros(self.policy.obs_dim, dtype=np.float32))
+    self.policy.step(np.zeros(self.policy.obs_dim, dtype=np.float32), crops)
     self.policy.reset()
 
   def start(self) -> None:
@@ -384,6 +436,8 @@ class ExploreNode:
     if self._slam is None:  # the run starts: map frame = odom frame at this pose
       self._slam = self._make_slam(odom)
       self._slam.reset(torch.zeros(1, dtype=torch.long), torch.as_tensor(odom, dtype=torch.float32)[None])
+      self._visited = self._new_visited(self._slam)  # with the SLAM: a new run starts with nothing visited
+      self._planner = self._new_planner(self._slam)  # and a fresh plan
       from aslam.uncertainty import UncertaintySignal
 
       self._signal = UncertaintySignal(pol.uncertainty, 1)
@@ -403,7 +457,11 @@ class ExploreNode:
 
     yaw = torch.tensor([wrap(float(odom[2]) + self.cfg.yaw_offset)])
     obs = policy_observation(torch.as_tensor(scan)[None], yaw, torch.tensor([u]) if pol.use_uncertainty else None)
-    v, w = self._limit(*pol.step(obs[0].numpy()), scan)
+    if pol.map_obs is not None:  # the map variant: crops of this node's own SLAM map at its estimate
+      self.crops = self.map_input(self._slam, self._visited, pose)
+      if self._planner is not None:  # trained with the frontier planner's hint: plan on the same map
+        obs = torch.cat([obs, self.plan_hint(scan, pose)], dim=-1)
+    v, w = self._limit(*pol.step(obs[0].numpy(), self.crops), scan)
     self.publish_cmd(v, w, fresh_only=True)
     self._publish_estimate(pose, cov, odom, scan_stamp)
 
@@ -517,7 +575,8 @@ def explore(
   old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
   try:
     node.start()
-    print(f"aslam ros2 explore: policy {pol.name}, {config.scan_topic} + {config.odom_source} -> {config.cmd_vel_topic} at {config.rate} Hz")
+    crops = "" if pol.map_shape is None else f", map crops {'x'.join(map(str, pol.map_shape))} from its own SLAM"
+    print(f"aslam ros2 explore: policy {pol.name}{crops}, {config.scan_topic} + {config.odom_source} -> {config.cmd_vel_topic} at {config.rate} Hz")
     node.run(duration)
   finally:
     for s, h in old.items():
@@ -529,3 +588,27 @@ def explore(
       atomic_write_text(stats_out, json.dumps(stats, indent=1))
     transport.close()
   return stats
+
+
+class _PlannerView:
+  """What ``FrontierAgent`` reads of an env, for the node's one robot: its SLAM (map and grid), the pose
+  estimate, the last scan and the lidar's geometry."""
+
+  num_envs = 1
+  device = torch.device("cpu")
+
+  def __init__(self, slam, beam_angles: np.ndarray, mount, lidar):
+    from types import SimpleNamespace
+
+    from aslam.lidar import LidarGeometry
+
+    self.slam = slam
+    geo = LidarGeometry(
+      beam_angles=np.asarray(beam_angles, np.float32), mount=tuple(float(v) for v in mount), min_range=lidar.min_range, max_range=lidar.max_range
+    )
+    self.sim = SimpleNamespace(lidar_geometry=geo, ranges=torch.full((1, len(beam_angles)), float(lidar.max_range)))
+    self.est_pose = torch.zeros(1, 3)
+
+  def set(self, scan: np.ndarray, pose: np.ndarray) -> None:
+    self.sim.ranges = torch.as_tensor(np.asarray(scan, np.float32)).reshape(1, -1)
+    self.est_pose = torch.as_tensor(np.asarray(pose, np.float64), dtype=torch.float32).reshape(1, 3)

@@ -10,6 +10,12 @@ model must load and take one step with the layout the file describes, or the fil
 (UserError naming it). ``check_speed_limits`` bounds the action range by the node's limits.
 Both paths compute the same thing (``aslam.rl.export.ExportedActor``): normalizer, one GRU
 step, MLP mean, the training's action mapping -> (v m/s, w rad/s).
+
+A ``map`` variant policy (``ExportedMapActor``) also takes the egocentric crops of the robot's own
+SLAM map each step (``step(obs, crops)``; the node builds them with ``aslam.env.map_obs.map_crops``).
+Its ``MapObsConfig`` (``ExplorerPolicy.map_obs``) comes from the checkpoint's configuration, or from
+policy.json (``aslam.rl.export.map_obs_from_meta``, every field checked), which also gives the SLAM's
+resolution and log-odds increments the crops were trained on.
 """
 
 from __future__ import annotations
@@ -17,12 +23,13 @@ from __future__ import annotations
 import functools
 import json
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from aslam.env.map_obs import MapObsConfig, map_shape
 from aslam.lidar import LidarConfig
 from aslam.safety import UserError, one_line_text
 from aslam.slam import SlamConfig
@@ -33,7 +40,8 @@ __all__ = ["ExplorerPolicy", "check_speed_limits", "load_explorer", "read_policy
 
 @dataclass
 class ExplorerPolicy:
-  """A recurrent explorer: ``reset()`` at the start of a run, then ``step(obs) -> (v, w)``."""
+  """A recurrent explorer: ``reset()`` at the start of a run, then ``step(obs) -> (v, w)``
+  (``step(obs, crops)`` for a map policy: ``map_obs`` set)."""
 
   name: str
   lidar: LidarConfig
@@ -49,6 +57,8 @@ class ExplorerPolicy:
   obs_dim: int
   v_max: float
   w_max: float
+  map_obs: MapObsConfig | None = None
+  """The map variant's crops (``aslam.env.map_obs``) the policy takes besides the observation; None: none (a paper variant)."""
   _run: object = field(repr=False, default=None)
   _h0: np.ndarray = field(repr=False, default=None)
   _h: np.ndarray = field(repr=False, default=None)
@@ -57,29 +67,53 @@ class ExplorerPolicy:
     """Zero GRU state (a new run)."""
     self._h = self._h0.copy()
 
-  def step(self, obs: np.ndarray) -> tuple[float, float]:
-    """One control step: (obs_dim,) observation -> command (v, w); advances the GRU state."""
+  @property
+  def map_shape(self) -> tuple[int, int, int] | None:
+    """(C, S, S) of the crops a map policy takes; None for a paper variant."""
+    return None if self.map_obs is None else map_shape(self.map_obs)
+
+  def step(self, obs: np.ndarray, crops: np.ndarray | torch.Tensor | None = None) -> tuple[float, float]:
+    """One control step: (obs_dim,) observation (and, for a map policy, the (C, S, S) or (1, C, S, S)
+    uint8 crops of ``map_crops``) -> command (v, w); advances the GRU state."""
     obs = np.asarray(obs, dtype=np.float32).reshape(1, -1)
     if obs.shape[1] != self.obs_dim:
       raise ValueError(f"policy {self.name} takes {self.obs_dim} observation values, got {obs.shape[1]}")
     if self._h is None:
       self.reset()
-    cmd, self._h = self._run(obs, self._h)
+    if self.map_obs is None:
+      if crops is not None:
+        raise ValueError(f"policy {self.name} takes no map crops (it is not a map-variant policy)")
+      cmd, self._h = self._run(obs, self._h)
+    else:
+      if crops is None:
+        raise ValueError(f"policy {self.name} is a map-variant policy: it takes the map crops besides the observation")
+      c = crops.numpy() if isinstance(crops, torch.Tensor) else np.asarray(crops)
+      if c.dtype != np.uint8 or c.shape[-3:] != self.map_shape or c.size != int(np.prod(self.map_shape)):
+        raise ValueError(f"policy {self.name} takes uint8 map crops of shape {self.map_shape}, got {c.dtype} {c.shape}")
+      cmd, self._h = self._run(obs, self._h, np.ascontiguousarray(c.reshape(1, *self.map_shape)))
     return float(cmd[0, 0]), float(cmd[0, 1])
 
 
 def _torch_policy(spec: str) -> ExplorerPolicy:
-  from aslam.rl.export import ExportedActor, load_policy
+  from aslam.rl.export import ExportedMapActor, exported_actor, load_policy
 
   actor, cfg, _ = load_policy(spec, device="cpu")
-  model = ExportedActor(actor, cfg.env.action).eval()
+  model = exported_actor(actor, cfg.env.action).eval()
+  env = cfg.env
+  map_obs = None
+  if isinstance(model, ExportedMapActor):
+    if not env.use_map or tuple(model.map_shape) != map_shape(env.map_obs):
+      raise UserError(f"{spec}: its actor takes map crops {tuple(model.map_shape)}, its configuration describes {env.variant!r} / {env.map_obs}")
+    map_obs = env.map_obs
 
-  def run(obs: np.ndarray, h: np.ndarray):
+  def run(obs: np.ndarray, h: np.ndarray, crops: np.ndarray | None = None):
     with torch.inference_mode():
-      cmd, _, h_out = model(torch.from_numpy(obs), torch.from_numpy(h))
+      if crops is None:
+        cmd, _, h_out = model(torch.from_numpy(obs), torch.from_numpy(h))
+      else:
+        cmd, _, h_out = model(torch.from_numpy(obs), torch.from_numpy(crops), torch.from_numpy(h))
     return cmd.numpy(), h_out.numpy().copy()
 
-  env = cfg.env
   return ExplorerPolicy(
     name=str(spec),
     lidar=env.sim.lidar,
@@ -90,6 +124,7 @@ def _torch_policy(spec: str) -> ExplorerPolicy:
     obs_dim=model.obs_dim,
     v_max=env.action.v_max,
     w_max=env.action.w_max,
+    map_obs=map_obs,
     _run=run,
     _h0=model.initial_state(1).numpy(),
   )
@@ -139,6 +174,23 @@ def read_policy_meta(meta_path: Path) -> dict:
   return meta
 
 
+def _map_meta(meta_path: Path, meta: dict) -> tuple[MapObsConfig, SlamConfig]:
+  """A map policy's ``MapObsConfig`` and the SLAM its crops were trained on (``SlamConfig()`` with
+  policy.json's ``map_input.slam``: resolution, hit, miss, clamp), checked; else UserError naming the file."""
+  from aslam.rl.export import map_obs_from_meta
+
+  try:
+    cfg = map_obs_from_meta(meta, str(meta_path))
+    s = meta["map_input"]["slam"]
+    if not (s["hit"] > 0 > s["miss"]):
+      raise ValueError(f"{meta_path}: map_input.slam needs hit > 0 > miss (log-odds increments), got {s['hit']!r} and {s['miss']!r}")
+    slam = replace(SlamConfig(), resolution=float(s["resolution"]), hit=float(s["hit"]), miss=float(s["miss"]), clamp=float(s["clamp"]))
+  except ValueError as e:
+    msg = str(e)
+    raise UserError(msg if msg.startswith(str(meta_path)) else f"{meta_path}: {msg}") from None
+  return cfg, slam
+
+
 def _onnx_policy(path: Path) -> ExplorerPolicy:
   try:
     import onnxruntime as ort
@@ -162,13 +214,17 @@ def _onnx_policy(path: Path) -> ExplorerPolicy:
     num("action_mapping.w_max", 0.0, 100.0, lo_open=True),
   )  # the node's limits: check_speed_limits
   variant, mode = meta.get("variant"), meta["uncertainty"].get("mode")
-  if variant not in ("uncertainty", "exploratory"):
-    raise UserError(f"{meta_path}: variant must be 'uncertainty' or 'exploratory', got {variant!r}")
+  if variant not in ("uncertainty", "exploratory", "map"):
+    raise UserError(f"{meta_path}: variant must be 'uncertainty', 'exploratory' or 'map', got {variant!r}")
   if mode not in ("fixed", "episode"):
     raise UserError(f"{meta_path}: uncertainty.mode must be 'fixed' or 'episode', got {mode!r}")
+  use_u = variant in ("uncertainty", "map")
   obs_dim = num("obs_dim", 1, MAX_BEAMS + 2, integer=True)
-  if obs_dim != n_beams + 1 + (variant == "uncertainty"):
-    raise UserError(f"{meta_path}: obs_dim {obs_dim} does not fit {n_beams} beams + yaw{' + U' if variant == 'uncertainty' else ''}")
+  if obs_dim != n_beams + 1 + use_u:
+    raise UserError(f"{meta_path}: obs_dim {obs_dim} does not fit {n_beams} beams + yaw{' + U' if use_u else ''}")
+  map_obs, slam = None, SlamConfig()
+  if variant == "map":
+    map_obs, slam = _map_meta(meta_path, meta)
   lidar = LidarConfig(n_beams=n_beams, fov=fov, min_range=min_range, max_range=max_range)
   ucfg = UncertaintyConfig(mode=mode, d_min=d_min, d_max=d_max, decay=decay)
   size_b = path.stat().st_size
@@ -180,12 +236,14 @@ def _onnx_policy(path: Path) -> ExplorerPolicy:
     raise UserError(f"{path}: not a readable ONNX model ({one_line_text(str(e))[:300]})") from None
   h0 = np.zeros((layers, 1, size), dtype=np.float32)
 
-  def run(obs: np.ndarray, h: np.ndarray):
-    cmd, _, h_out = sess.run(["cmd", "actions", "h_out"], {"obs": obs, "h_in": h})
+  def run(obs: np.ndarray, h: np.ndarray, crops: np.ndarray | None = None):
+    feed = {"obs": obs, "h_in": h} if crops is None else {"obs": obs, "map": crops, "h_in": h}
+    cmd, _, h_out = sess.run(["cmd", "actions", "h_out"], feed)
     return cmd, h_out
 
   try:  # one step with the layout policy.json describes: the model must take it and give (1, 2) and the state back
-    cmd, h1 = run(np.zeros((1, obs_dim), dtype=np.float32), h0)
+    crops0 = None if map_obs is None else np.zeros((1, *map_shape(map_obs)), dtype=np.uint8)
+    cmd, h1 = run(np.zeros((1, obs_dim), dtype=np.float32), h0, crops0)
     ok = np.shape(cmd) == (1, 2) and np.shape(h1) == h0.shape
   except Exception as e:
     raise UserError(f"{path}: the model does not run with the layout of {meta_path.name} ({one_line_text(str(e))[:300]})") from None
@@ -197,13 +255,14 @@ def _onnx_policy(path: Path) -> ExplorerPolicy:
   return ExplorerPolicy(
     name=str(path),
     lidar=lidar,
-    slam=SlamConfig(),
+    slam=slam,
     uncertainty=ucfg,
-    use_uncertainty=variant == "uncertainty",
+    use_uncertainty=use_u,
     u_at_reset=EnvConfig().u_at_reset,
     obs_dim=obs_dim,
     v_max=v_max,
     w_max=w_max,
+    map_obs=map_obs,
     _run=run,
     _h0=h0,
   )

@@ -10,6 +10,7 @@
 #   4. copy out: $OUT/run_map.tgz (newest checkpoint, imitation checkpoint and log, config, events) for
 #      the next call, $OUT/eval.tgz, $OUT/map.log.
 # Usage (device, after the bundle is staged):  BUDGET=560 bash tools/gpu/map.sh       (repeat until "done")
+#   HINT=0: without the frontier planner's hint (MapObsConfig.frontier_hint), the crops alone
 # CPU smoke test (tests/test_gpu_scripts.py): TINY=1 OUT=/tmp/x bash tools/gpu/map.sh
 set -uo pipefail
 T0=$(date +%s)
@@ -39,7 +40,8 @@ imitated() {  # DAgger iterations behind the run's checkpoints (all of them once
   [ -f "$RUNS/map/model_0.pt" ] || { echo 0; return; }
   $PY -c "from aslam.rl.checkpoint import load_checkpoint as l; print(((l('$RUNS/map/model_0.pt').get('infos') or {}).get('imitate') or {}).get('iteration', 0))" 2>/dev/null || echo 0
 }
-common="--scene procedural --variant map --env.privileged-critic --num-envs $NUM_ENVS --log-root $RUNS $DEVICE"
+HINTF=""; [ "${HINT:-1}" = "1" ] && HINTF="--env.map-obs.frontier-hint"   # the frontier planner's view in the observation (docs/imitation.md)
+common="--scene procedural --variant map --env.privileged-critic $HINTF --num-envs $NUM_ENVS --log-root $RUNS $DEVICE"
 
 # --- 1. imitation ----------------------------------------------------------------------------
 k=$(imitated)

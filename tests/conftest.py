@@ -53,7 +53,8 @@ def device() -> str:
 def random_checkpoint(path, variant: str = "uncertainty"):
   """An aslam checkpoint of a random actor (no training) whose observation normalizer has
   non-trivial statistics and whose actions are of order 1 (tanh exercised away from 0); variant
-  'map' makes a MapRNNModel with the default 8 x 32 x 32 map crops."""
+  'map' makes a MapRNNModel with the default 8 x 32 x 32 map crops, 'map_hint' the same with the frontier
+  planner's hint (``MapObsConfig.frontier_hint``: 5 more values in the policy observation)."""
   import torch
   from rsl_rl.utils import resolve_class
   from tensordict import TensorDict
@@ -62,8 +63,17 @@ def random_checkpoint(path, variant: str = "uncertainty"):
   from aslam.rl.config import resolve, rsl_rl_cfg, to_dict, train_config
 
   torch.manual_seed(0)
+  import dataclasses
+
+  from aslam.env.config import obs_dim
+  from aslam.env.map_obs import MapObsConfig
+
+  hint = variant == "map_hint"
+  variant = "map" if hint else variant
   cfg = resolve(train_config(device="cpu", num_envs=4, variant=variant, slam="warp" if variant == "map" else "toy"))
-  dim = 129 if variant == "exploratory" else 130
+  if hint:
+    cfg = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, map_obs=MapObsConfig(frontier_hint=True)))
+  dim = obs_dim(cfg.env)
   dims = {"policy": dim}
   groups = {"policy": torch.zeros(1, dim)}
   shape = map_obs_shape(cfg.env)

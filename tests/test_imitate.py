@@ -57,14 +57,20 @@ def test_tiny_recipe_loss_falls(tiny_run):
   last = sum(r["loss"] for r in log[-3:]) / 3
   assert last < 0.8 * first, (first, last)
   # held-out states (other layouts: another seed), driven and labelled by the expert: the learner's
-  # commands are finite and in the box; at this size they do NOT yet beat the best constant policy on
-  # those states (measured: squared error 1.28 against 0.81, docs/imitation.md), so that is not asserted
+  # scaled commands agree with the expert's better than the best constant policy on those very states
+  # (the targets' mean: no constant does better in squared error)
   actor, tcfg, _ = load_policy(run_dir / "model_0.pt")
+  assert tcfg.env.map_obs.frontier_hint  # the recipe's default: the frontier planner's hint in the observation
   env = ActiveSlamEnv(dataclasses.replace(tcfg.env, sim=dataclasses.replace(tcfg.env.sim, seed=99, num_envs=4), auto_reset=False))
-  chunk = label_rollout(env, FrontierAgent(cfg.expert), actor, steps=16)
+  chunk = label_rollout(env, FrontierAgent(cfg.expert), actor, steps=24)
   with torch.no_grad():
     loss, u = bc_loss(actor, chunk, tcfg.env.action)
   assert torch.isfinite(loss) and u.abs().max() <= 1.0 and chunk.valid.any()
+  v = chunk.valid
+  target = chunk.target[v]
+  learner = ((u[v] - target) ** 2).sum(-1).mean()
+  constant = ((target - target.mean(0)) ** 2).sum(-1).mean()
+  assert learner < constant, (float(learner), float(constant))
 
 
 @pytest.mark.slow

@@ -140,3 +140,40 @@ def test_a_map_export_with_a_bad_map_obs_is_refused_naming_the_file(map_export, 
       main(["ros2", "explore", "--transport", "memory", "--duration", "0.2", "--policy", str(d / "policy.onnx")])
     out = err.getvalue()
     assert e.value.code == 2 and len(out.strip().splitlines()) == 1 and str(d / "policy.json") in out and what in out, out
+
+
+def test_a_hint_policy_plans_on_the_nodes_own_slam(make_checkpoint, tmp_path):
+  """A map policy trained with the frontier hint: the node runs the frontier planner on its own SLAM map and
+  pose estimate, and the observation's tail is that planner's hint."""
+  from aslam.env.frontier import HINT_DIM, FrontierAgent
+
+  pol = load_explorer(make_checkpoint(tmp_path / "model_1.pt", "map_hint"))
+  assert pol.map_obs.frontier_hint and pol.obs_dim == 130 + HINT_DIM
+  tr = MemoryTransport()
+  node = ExploreNode(ExploreConfig(transport="memory", stop_distance=0.0, scan_timeout=60.0, odom_timeout=60.0), pol, tr, log=lambda s: None)
+  node.start()
+  scan, odom = tr.publisher("/scan", M.LaserScan, SENSOR_QOS), tr.publisher("/odom", M.Odometry, SENSOR_QOS)
+  seen = []
+  orig = node.plan_hint
+
+  def spy(s, p):
+    h = orig(s, p)
+    seen.append(h)
+    return h
+
+  node.plan_hint = spy
+  try:
+    for k in range(12):
+      x, y, yaw = -1.0 + 0.05 * k, -0.5, 0.3
+      t = 1.0 + 0.1 * k
+      odom.publish(_odom(x, y, yaw, t))
+      scan.publish(_room_scan(x, y, yaw, t))
+      node.tick()
+    planner, view = node._planner
+    assert isinstance(planner, FrontierAgent) and view.slam is node._slam
+  finally:
+    node.shutdown()
+  assert len(seen) == 12
+  hints = torch.cat(seen)
+  assert hints.shape == (12, HINT_DIM) and torch.all((hints[:, 2] > 0).float() + hints[:, 3] + hints[:, 4] == 1.0)
+  assert bool((hints[:, 2] > 0).any()), "the planner found a frontier in the room and follows it"

@@ -24,8 +24,8 @@ from typing import TYPE_CHECKING, Protocol
 
 import torch
 
-from aslam.env.config import EnvConfig, action_to_command
-from aslam.env.frontier import FrontierAgent, FrontierConfig
+from aslam.env.config import EnvConfig, action_to_command, obs_dim
+from aslam.env.frontier import HINT_DIM, FrontierAgent, FrontierConfig
 from aslam.gridplan import descend, wavefront, wavefront_reference
 
 if TYPE_CHECKING:
@@ -183,8 +183,15 @@ class PolicyAgent:
     self.actor.reset()
 
   def act(self, env) -> torch.Tensor:
+    obs = env.get_observations()
+    own = obs_dim(self.train_cfg.env)
+    if obs["policy"].shape[-1] == own + HINT_DIM and getattr(env, "planner", None) is not None and own != obs["policy"].shape[-1]:
+      # an env shared with a map policy that sees the frontier planner's hint (aslam demo): that hint
+      # ends the observation, what is before it is this policy's own observation
+      obs = obs.clone(recurse=False)
+      obs["policy"] = obs["policy"][:, :own]
     with torch.inference_mode():
-      actions = self.actor(env.get_observations(), stochastic_output=self.stochastic)
+      actions = self.actor(obs, stochastic_output=self.stochastic)
     return action_to_command(actions.clone(), self.train_cfg.env.action)
 
 

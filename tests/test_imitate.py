@@ -38,7 +38,7 @@ def tiny_run(tmp_path_factory):
   root = tmp_path_factory.mktemp("imitate")
   cfg = ImitateConfig(
     dagger=DaggerConfig(
-      iterations=10, steps_per_iter=8, episode_steps=40, segment_steps=8, beta_iterations=6, beta_end=0.5, updates_per_iter=6, learning_rate=1e-3
+      iterations=16, steps_per_iter=8, episode_steps=64, segment_steps=8, beta_iterations=8, beta_end=0.5, updates_per_iter=6, learning_rate=1e-3
     ),
     env=dataclasses.replace(ImitateConfig().env, sim=SimConfig(scene="procedural", num_envs=4, seed=3, device="cpu")),
     log_root=str(root),
@@ -62,7 +62,7 @@ def test_tiny_recipe_loss_falls(tiny_run):
   actor, tcfg, _ = load_policy(run_dir / "model_0.pt")
   assert tcfg.env.map_obs.frontier_hint  # the recipe's default: the frontier planner's hint in the observation
   env = ActiveSlamEnv(dataclasses.replace(tcfg.env, sim=dataclasses.replace(tcfg.env.sim, seed=99, num_envs=4), auto_reset=False))
-  chunk = label_rollout(env, FrontierAgent(cfg.expert), actor, steps=24)
+  chunk = label_rollout(env, FrontierAgent(cfg.expert), actor, steps=32)
   with torch.no_grad():
     loss, u = bc_loss(actor, chunk, tcfg.env.action)
   assert torch.isfinite(loss) and u.abs().max() <= 1.0 and chunk.valid.any()
@@ -73,20 +73,5 @@ def test_tiny_recipe_loss_falls(tiny_run):
   assert learner < constant, (float(learner), float(constant))
 
 
-@pytest.mark.slow
-def test_the_checkpoint_fine_tunes_with_ppo_and_a_critic_warm_up(tiny_run, tmp_path):
-  """aslam train --resume on the imitation checkpoint: the warm-up iteration changes the critic only."""
-  from aslam.rl.checkpoint import load_checkpoint
-  from aslam.rl.config import RunConfig, TrainConfig, resolve
-  from aslam.rl.train import train
-
-  run_dir, cfg = tiny_run
-  before = load_checkpoint(run_dir / "model_0.pt")
-  env = dataclasses.replace(cfg.env, sim=dataclasses.replace(cfg.env.sim, num_envs=4, device="cpu"))
-  tcfg = TrainConfig(run=RunConfig(iterations=1, steps_per_env=8, critic_warmup_iterations=1, log_root=str(tmp_path)), resume=str(run_dir), env=env)
-  out = train(resolve(tcfg))
-  after = load_checkpoint(out / "model_1.pt")
-  assert after["iter"] == 1
-  for k, v in before["actor_state_dict"].items():
-    assert torch.equal(v, after["actor_state_dict"][k]), k
-  assert any(not torch.equal(v, after["critic_state_dict"][k]) for k, v in before["critic_state_dict"].items())
+# The PPO fine-tuning of an imitation checkpoint with a critic warm-up (the actor stays bit-identical,
+# the critic changes) is asserted by tests/test_map_script.py, whose recipe runs exactly that through the CLI.

@@ -25,9 +25,10 @@ def _run(tmp: Path, cwd: Path, **env: str) -> str:
 
 @pytest.mark.slow
 def test_map_script_imitates_fine_tunes_and_evaluates(tmp_path: Path):
-  """One call does it all at tiny sizes: 2 DAgger iterations, 1 PPO iteration (a critic warm-up), the
-  evaluation beside the frontier explorer on a held-out layout, and the packed run for the next call
-  (the resume from a carried run is runs.sh's, tested with paper.sh)."""
+  """One call does it all at tiny sizes: 2 DAgger iterations, 1 PPO iteration (a critic warm-up: the actor
+  stays bit-identical, the critic changes), the evaluation beside the frontier explorer on a held-out
+  layout, and the packed run for the next call (the resume from a carried run is runs.sh's, tested with
+  paper.sh)."""
   work = tmp_path / "work"
   work.mkdir()
   log = _run(tmp_path, work, IMITATE_IT="2", PPO_IT="1", MIN_S="5")
@@ -36,3 +37,14 @@ def test_map_script_imitates_fine_tunes_and_evaluates(tmp_path: Path):
   with tarfile.open(tmp_path / "out" / "run_map.tgz") as t:
     assert "map/model_1.pt" in t.getnames()
   assert (tmp_path / "eval" / "map_procedural_test_1" / "metrics.json").is_file()
+  # the PPO iteration was a critic warm-up (--critic-warmup-iterations): the actor of the imitation
+  # checkpoint comes through bit-identical, the critic has learned
+  import torch
+
+  from aslam.rl.checkpoint import load_checkpoint
+
+  before, after = load_checkpoint(tmp_path / "runs" / "map" / "model_0.pt"), load_checkpoint(tmp_path / "runs" / "map" / "model_1.pt")
+  assert after["iter"] == 1
+  for k, v in before["actor_state_dict"].items():
+    assert torch.equal(v, after["actor_state_dict"][k]), k
+  assert any(not torch.equal(v, after["critic_state_dict"][k]) for k, v in before["critic_state_dict"].items())

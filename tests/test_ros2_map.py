@@ -177,3 +177,21 @@ def test_a_hint_policy_plans_on_the_nodes_own_slam(make_checkpoint, tmp_path):
   hints = torch.cat(seen)
   assert hints.shape == (12, HINT_DIM) and torch.all((hints[:, 2] > 0).float() + hints[:, 3] + hints[:, 4] == 1.0)
   assert bool((hints[:, 2] > 0).any()), "the planner found a frontier in the room and follows it"
+
+
+@pytest.mark.slow
+def test_a_hint_policy_exports_and_loads_from_onnx(make_checkpoint, tmp_path):
+  """The ONNX export of a hint policy: policy.json names the planner's 5 values at the end of obs_layout, and
+  the loader sizes obs_dim with them (135) and runs a step."""
+  pytest.importorskip("onnxruntime")
+  from aslam.env.frontier import HINT_DIM
+  from aslam.rl.export import export
+
+  ck = make_checkpoint(tmp_path / "model_1.pt", "map_hint")
+  export(ck, tmp_path / "exported", onnx=True, torchscript=False, slim=False)
+  meta = json.loads((tmp_path / "exported" / "policy.json").read_text())
+  assert meta["obs_dim"] == 130 + HINT_DIM and meta["obs_layout"][-HINT_DIM:][0] == "plan_cos" and meta["map_obs"]["frontier_hint"] is True
+  pol = load_explorer(tmp_path / "exported" / "policy.onnx")
+  assert pol.obs_dim == 130 + HINT_DIM and pol.map_obs.frontier_hint
+  v, w = pol.step(np.zeros(pol.obs_dim, np.float32), np.zeros(pol.map_shape, np.uint8))
+  assert np.isfinite(v) and np.isfinite(w)

@@ -195,7 +195,6 @@ class PolicyAgent:
     return action_to_command(actions.clone(), self.train_cfg.env.action)
 
 
-
 class MixedAgent:
   """Several agents side by side in one env: ``agents[j]`` drives worlds ``j * block .. (j + 1) * block - 1``.
 

@@ -126,7 +126,16 @@ class DaggerConfig:
 
 
 def _imitate_env() -> EnvConfig:
-  return EnvConfig(sim=SimConfig(scene="procedural", num_envs=None), variant="map", map_obs=MapObsConfig(frontier_hint=True), privileged_critic=True)
+  # collision_range 0: an episode ends on physical contact only, as in the evaluation. The paper's 0.3 m
+  # lidar criterion (the PPO default) would end most expert-driven episodes too (the expert keeps 0.22 m
+  # from walls), so the final phase of an episode (map complete: turn, then stop) would never be seen.
+  return EnvConfig(
+    sim=SimConfig(scene="procedural", num_envs=None),
+    variant="map",
+    map_obs=MapObsConfig(frontier_hint=True),
+    privileged_critic=True,
+    collision_range=0.0,
+  )
 
 
 @dataclass(frozen=True)

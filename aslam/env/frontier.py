@@ -29,6 +29,7 @@ __all__ = ["FrontierAgent", "FrontierConfig", "HINT_DIM"]
 HINT_DIM = 5
 """Size of ``FrontierAgent.hint``, the planner's view a policy may observe (``MapObsConfig.frontier_hint``)."""
 
+
 @dataclass(frozen=True)
 class FrontierConfig:
   """Frontier explorer parameters (lengths in metres, on the SLAM grid)."""

@@ -225,7 +225,9 @@ def _onnx_policy(path: Path) -> ExplorerPolicy:
   hint = 5 if map_obs is not None and map_obs.frontier_hint else 0  # aslam.env.frontier.HINT_DIM
   obs_dim = num("obs_dim", 1, MAX_BEAMS + 2 + hint, integer=True)
   if obs_dim != n_beams + 1 + use_u + hint:
-    raise UserError(f"{meta_path}: obs_dim {obs_dim} does not fit {n_beams} beams + yaw{' + U' if use_u else ''}{' + the planner hint' if hint else ''}")
+    raise UserError(
+      f"{meta_path}: obs_dim {obs_dim} does not fit {n_beams} beams + yaw{' + U' if use_u else ''}{' + the planner hint' if hint else ''}"
+    )
   lidar = LidarConfig(n_beams=n_beams, fov=fov, min_range=min_range, max_range=max_range)
   ucfg = UncertaintyConfig(mode=mode, d_min=d_min, d_max=d_max, decay=decay)
   size_b = path.stat().st_size

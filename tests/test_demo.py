@@ -77,15 +77,16 @@ def test_demo_starts_both_agents_from_the_same_pose(tmp_path, plotted, separate,
 
 
 def test_demo_shows_a_map_policy_first_beside_the_frontier_and_the_paper_policy(tmp_path, plotted, make_checkpoint, monkeypatch, capsys):
-  """With a map policy (here a random one), three agents from one start, side by side in one env;
-  the map policy's actor is fed the env's 'map' crops."""
-  ck = make_checkpoint(tmp_path / "model_1.pt", "map")
+  """With a map policy (here a random one with the frontier hint, as the shipped one), three agents from
+  one start, side by side in one env; the map policy's actor is fed the env's 'map' crops and the
+  135-value observation, the paper policy its own first 130 values of it (else its actor would refuse)."""
+  ck = make_checkpoint(tmp_path / "model_1.pt", "map_hint")
   groups: list[tuple] = []
   act = PolicyAgent.act
 
   def spy(self, env):
     obs = env.get_observations()
-    groups.append((self.train_cfg.env.variant, tuple(obs.keys()), tuple(obs["map"].shape)))
+    groups.append((self.train_cfg.env.variant, tuple(obs.keys()), tuple(obs["map"].shape), obs["policy"].shape[-1]))
     return act(self, env)
 
   monkeypatch.setattr(PolicyAgent, "act", spy)
@@ -96,6 +97,7 @@ def test_demo_shows_a_map_policy_first_beside_the_frontier_and_the_paper_policy(
   np.testing.assert_array_equal(plotted[0].starts, plotted[1].starts)
   np.testing.assert_array_equal(plotted[0].starts, plotted[2].starts)
   assert {g[0] for g in groups} == {"map", "uncertainty"} and all("map" in g[1] and g[2] == (3, 8, 32, 32) for g in groups)
+  assert {g[3] for g in groups} == {135}, "the shared env is the hint policy's"
   _busy_png(png, min_width=2000)
   out = capsys.readouterr().out
   assert "3 agents side by side in one env" in out and out.count("explored") == 3

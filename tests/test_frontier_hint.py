@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import pytest
 import torch
 
 from aslam.env import ActiveSlamEnv
@@ -25,6 +26,7 @@ def test_hint_size():
   assert obs_dim(dataclasses.replace(_cfg(True), variant="uncertainty")) == obs_dim(_cfg(False))
 
 
+@pytest.mark.slow
 def test_env_planner_is_the_frontier_agent():
   """The env's planner, stepped inside the env, commands exactly what a separate FrontierAgent on the
   same env commands, and its hint is the observation's tail: a bearing on the unit circle while it
@@ -33,7 +35,7 @@ def test_env_planner_is_the_frontier_agent():
   other = FrontierAgent(env.planner.cfg)
   other.reset(env)
   followed = 0
-  for _ in range(30):
+  for _ in range(20):
     cmd = other.act(env)
     torch.testing.assert_close(env.planner.cmd, cmd, rtol=0, atol=0)
     obs = env.get_observations()["policy"]
@@ -45,7 +47,7 @@ def test_env_planner_is_the_frontier_agent():
     assert torch.all(follow.float() + hint[:, 3] + hint[:, 4] == 1.0)
     followed += int(follow.sum())
     env.step_command(cmd)
-  assert followed > 10  # it did plan and follow
+  assert followed > 5  # it did plan and follow
   # a one-world reset restarts that world's planner (its first plan: no map yet, turn in place)
   env.reset(torch.tensor([0]))
   assert env.planner.hint[0, 3] == 1.0

@@ -21,13 +21,16 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def eval_rows(folders: list[Path]) -> list[dict]:
-  """One row per (scene, agent): runs x steps, explored % (mean, sd, best), collision %, ATE, mean U."""
+def eval_rows(folders: list[Path], skip: tuple[str, ...] = ()) -> list[dict]:
+  """One row per (scene, agent): runs x steps, explored % (mean, sd, best), collision %, ATE, mean U;
+  agents whose name starts with one of ``skip`` are left out."""
   rows = []
   for folder in folders:
     data = json.loads((folder / "metrics.json").read_text())
     meta = data.get("meta", {})
     for r in data["results"]:
+      if r["agent"].startswith(tuple(skip)):
+        continue
       a = r["aggregate"]
       rows.append(
         {
@@ -58,6 +61,7 @@ def main(argv: list[str] | None = None) -> int:
   ap.add_argument("--wall-time-min", type=float, required=True, help="wall time of its training (minutes)")
   ap.add_argument("--device", required=True, help="what it trained on")
   ap.add_argument("--evals", type=Path, nargs="*", default=[], help="aslam eval folders for the evaluation table")
+  ap.add_argument("--skip-agent", nargs="*", default=[], help="leave out the evaluation rows of agents whose name starts with these")
   ap.add_argument("--note", default="", help="one paragraph: what it is, what it is not")
   ap.add_argument("--out-dir", type=Path, default=ROOT / "assets" / "policies")
   a = ap.parse_args(argv)
@@ -67,7 +71,7 @@ def main(argv: list[str] | None = None) -> int:
   from aslam.rl.runner import find_checkpoint
 
   ck = find_checkpoint(a.checkpoint)
-  rows = eval_rows(list(a.evals))
+  rows = eval_rows(list(a.evals), tuple(a.skip_agent))
   with tempfile.TemporaryDirectory() as tmp:
     written = export(ck, Path(tmp), onnx=False, torchscript=False, slim=True)
     meta = json.loads(Path(written["meta"]).read_text())

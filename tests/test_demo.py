@@ -103,11 +103,12 @@ def test_demo_shows_a_map_policy_first_beside_the_frontier_and_the_paper_policy(
   assert "3 agents side by side in one env" in out and out.count("explored") == 3
 
 
-def test_demo_without_the_shipped_map_policy_falls_back_to_two_agents(tmp_path, plotted, capsys):
+def test_demo_without_the_shipped_map_policy_falls_back_to_two_agents(tmp_path, plotted, capsys, monkeypatch):
   import aslam.demo as D
-  from aslam.rl.runner import shipped_policies
+  import aslam.rl.runner as R
 
-  assert D.MAP_POLICY not in shipped_policies() or pytest.skip("the map policy is shipped")
+  real = R.shipped_policies
+  monkeypatch.setattr(R, "shipped_policies", lambda: {k: v for k, v in real().items() if k != D.MAP_POLICY})  # an install without it
   demo(out=tmp_path, steps=3, device="cpu", baseline="wander")
   assert [r.agent for r in plotted][1:] == ["wander"] and plotted[0].agent.startswith("ppo_uncertainty")
   assert f"no map policy shipped ({D.MAP_POLICY})" in capsys.readouterr().out

@@ -174,6 +174,7 @@ class PolicyAgent:
     self.path = find_checkpoint(str(checkpoint))
     self.actor, self.train_cfg, self.infos = load_policy(self.path, device=device)
     self.stochastic = stochastic
+    self._obs_dim = obs_dim(self.train_cfg.env)
     self.name = f"ppo_{self.train_cfg.env.variant}:{self.path.parent.name}/{self.path.stem}"
 
   def base_env_config(self) -> EnvConfig:
@@ -184,8 +185,8 @@ class PolicyAgent:
 
   def act(self, env) -> torch.Tensor:
     obs = env.get_observations()
-    own = obs_dim(self.train_cfg.env)
-    if obs["policy"].shape[-1] == own + HINT_DIM and getattr(env, "planner", None) is not None and own != obs["policy"].shape[-1]:
+    own = self._obs_dim
+    if obs["policy"].shape[-1] == own + HINT_DIM and getattr(env, "planner", None) is not None:
       # an env shared with a map policy that sees the frontier planner's hint (aslam demo): that hint
       # ends the observation, what is before it is this policy's own observation
       obs = obs.clone(recurse=False)

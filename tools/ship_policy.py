@@ -22,33 +22,33 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def eval_rows(folders: list[Path], skip: tuple[str, ...] = ()) -> list[dict]:
-  """One row per (scene, agent): runs x steps, explored % (mean, sd, best), collision %, ATE, mean U;
-  agents whose name starts with one of ``skip`` are left out."""
+  """One row per (scene, agent) of the folders' metrics.json (read and checked by ``aslam results``'s
+  ``collect_evaluations``): runs x steps, explored % (mean, sd, best), collision %, ATE, mean U; agents
+  whose name starts with one of ``skip`` are left out."""
+  from aslam.eval.results import collect_evaluations
+
   rows = []
-  for folder in folders:
-    data = json.loads((folder / "metrics.json").read_text())
-    meta = data.get("meta", {})
-    for r in data["results"]:
-      if r["agent"].startswith(tuple(skip)):
-        continue
-      a = r["aggregate"]
-      rows.append(
-        {
-          "scene": r["scene"],
-          "agent": r["agent"],
-          "runs": r["runs"],
-          "steps": r["steps"],
-          "explored_pct_mean": round(a["explored_pct"]["mean"], 1),
-          "explored_pct_sd": round(a["explored_pct"]["sd"], 1),
-          "explored_pct_best": round(a["explored_pct"]["best"], 1),
-          "collision_pct": round(a["collision_pct"], 1),
-          "ate_rmse_m": round(a["ate_rmse"]["mean"], 3),
-          "u_mean": round(a["u_mean"]["mean"], 3),
-          "device": r.get("device"),
-          "date": meta.get("date"),
-          "commit": meta.get("commit"),
-        }
-      )
+  for r in collect_evaluations(folders):
+    if r["agent"].startswith(tuple(skip)):
+      continue
+    a, meta = r["aggregate"], r["meta"]
+    rows.append(
+      {
+        "scene": r["scene"],
+        "agent": r["agent"],
+        "runs": int(r["runs"]),
+        "steps": (meta.get("options") or {}).get("steps"),
+        "explored_pct_mean": round(a["explored_pct"]["mean"], 1),
+        "explored_pct_sd": round(a["explored_pct"]["sd"], 1),
+        "explored_pct_best": round(a["explored_pct"]["best"], 1),
+        "collision_pct": round(a["collision_pct"], 1),
+        "ate_rmse_m": round(a["ate_rmse"]["mean"], 3),
+        "u_mean": round(a["u_mean"]["mean"], 3),
+        "device": meta.get("device"),
+        "date": meta.get("date"),
+        "commit": meta.get("commit"),
+      }
+    )
   return rows
 
 

@@ -135,6 +135,7 @@ def _imitate_env() -> EnvConfig:
     map_obs=MapObsConfig(frontier_hint=True),
     privileged_critic=True,
     collision_range=0.0,
+    action=ActionConfig(v_deadband=0.04),
   )
 
 

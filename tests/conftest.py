@@ -50,11 +50,12 @@ def device() -> str:
   return "cpu"
 
 
-def random_checkpoint(path, variant: str = "uncertainty"):
+def random_checkpoint(path, variant: str = "uncertainty", v_deadband: float = 0.0):
   """An aslam checkpoint of a random actor (no training) whose observation normalizer has
   non-trivial statistics and whose actions are of order 1 (tanh exercised away from 0); variant
   'map' makes a MapRNNModel with the default 8 x 32 x 32 map crops, 'map_hint' the same with the frontier
-  planner's hint (``MapObsConfig.frontier_hint``: 5 more values in the policy observation)."""
+  planner's hint (``MapObsConfig.frontier_hint``: 5 more values in the policy observation); ``v_deadband``
+  goes into the action mapping (``ActionConfig.v_deadband``)."""
   import torch
   from rsl_rl.utils import resolve_class
   from tensordict import TensorDict
@@ -73,6 +74,8 @@ def random_checkpoint(path, variant: str = "uncertainty"):
   cfg = resolve(train_config(device="cpu", num_envs=4, variant=variant, slam="warp" if variant == "map" else "toy"))
   if hint:
     cfg = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, map_obs=MapObsConfig(frontier_hint=True)))
+  if v_deadband:
+    cfg = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, action=dataclasses.replace(cfg.env.action, v_deadband=v_deadband)))
   dim = obs_dim(cfg.env)
   dims = {"policy": dim}
   groups = {"policy": torch.zeros(1, dim)}

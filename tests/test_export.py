@@ -61,6 +61,24 @@ def test_onnx_and_torchscript_match_torch_over_50_steps(tmp_path: Path, variant:
   assert float(np.abs(act).max()) > 0.3
 
 
+def test_onnx_applies_the_v_deadband(tmp_path: Path, make_checkpoint):
+  """A policy trained with ActionConfig.v_deadband: the exported cmd zeroes the speeds below it as the
+  training mapping does, and policy.json records it."""
+  ck = make_checkpoint(tmp_path / "model_1.pt", "uncertainty", v_deadband=0.2)
+  files = export(ck, out_dir=tmp_path / "out", torchscript=False)
+  assert json.loads(Path(files["meta"]).read_text())["action_mapping"]["v_deadband"] == 0.2
+  actor, cfg, _ = load_policy(ck)
+  assert cfg.env.action.v_deadband == 0.2
+  obs = _observations(1, 64, 130)[0]
+  with torch.inference_mode():
+    ref = action_to_command(actor(TensorDict({"policy": obs}, batch_size=[64])), cfg.env.action).numpy()
+  sess = ort.InferenceSession(files["onnx"], providers=["CPUExecutionProvider"])
+  cmd, _, _ = sess.run(None, {"obs": obs.numpy(), "h_in": np.zeros((1, 64, 256), np.float32)})
+  np.testing.assert_allclose(cmd, ref, atol=1e-5)
+  v = cmd[:, 0]
+  assert (v == 0.0).sum() >= 4 and (v >= 0.2).sum() >= 4 and not np.any((v > 0.0) & (v < 0.2)), v
+
+
 def _maps(steps: int, batch: int, shape) -> torch.Tensor:
   """Random crops with structure: uniform bytes, plus runs of all-free / all-unknown cells."""
   g = torch.Generator().manual_seed(2)

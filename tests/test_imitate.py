@@ -24,6 +24,23 @@ def test_command_target_is_the_action_box_scaled():
   torch.testing.assert_close(command_target(cmd, a), torch.tensor([[-1.0, -1.0], [1.0, 1.0], [0.0, 0.25]]))
 
 
+def test_the_deadband_makes_stop_reachable():
+  """The map policy's slowest learned speed (the expert's stop through the target clip, atanh(-0.9)) is
+  0.02 m/s without a dead band: the imitation env's v_deadband maps it to 0, and speeds above it through."""
+  from aslam.env.config import ActionConfig, action_to_command
+  from aslam.imitate import action_target
+
+  a = ImitateConfig().env.action
+  assert a.v_deadband > 0.02
+  stop = action_target(torch.tensor([[-1.0, 0.0]]), a, 0.9)
+  assert float(action_to_command(stop, ActionConfig())[0, 0]) == pytest.approx(0.02, abs=1e-6)
+  assert float(action_to_command(stop, a)[0, 0]) == 0.0
+  fast = torch.tensor([[0.0, 0.5]])
+  torch.testing.assert_close(action_to_command(fast, a), action_to_command(fast, ActionConfig()))
+  with pytest.raises(ValueError, match="v_deadband"):
+    ActionConfig(v_deadband=0.5)
+
+
 def test_config_is_checked():
   with pytest.raises(ValueError, match="multiple"):
     DaggerConfig(episode_steps=100, steps_per_iter=32)

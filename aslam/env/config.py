@@ -25,6 +25,10 @@ class ActionConfig:
   mode 'tanh' (default): v = v_max / 2 * (1 + tanh a0) in (0, v_max), w = w_max * tanh a1 in (-w_max, w_max);
   mode 'clip': the same with tanh replaced by clip(., -1, 1), so v in [0, v_max], w in [-w_max, w_max].
   a = 0 (the initial policy mean) drives at v_max / 2 straight ahead.
+  v_deadband > 0: a forward speed below it becomes 0 (a motor's dead band). It makes "stop" reachable
+  for a policy whose raw action cannot reach the box's end: the map policy learns the expert's stop as
+  atanh(-0.9) (aslam.imitate's target clip), 0.05 v_max = 0.02 m/s, and crept into walls after its map
+  was complete (docs/imitation.md).
   """
 
   mode: Literal["tanh", "clip"] = "tanh"
@@ -33,12 +37,25 @@ class ActionConfig:
   """Largest forward speed (m/s); v is never negative."""
   w_max: float = 1.0
   """Largest turn rate magnitude (rad/s)."""
+  v_deadband: float = 0.0
+  """Forward speeds below this (m/s) become 0; 0 (the paper variants) maps every speed through."""
+
+  def __post_init__(self) -> None:
+    if self.mode not in ("tanh", "clip"):
+      raise ValueError(f"action.mode must be 'tanh' or 'clip', got {self.mode!r}")
+    if not self.v_max > 0 or not self.w_max > 0:
+      raise ValueError(f"action.v_max and action.w_max must be > 0, got {self.v_max}, {self.w_max}")
+    if not 0.0 <= self.v_deadband < self.v_max:
+      raise ValueError(f"action.v_deadband must be in [0, v_max = {self.v_max}), got {self.v_deadband}")
 
 
 def action_to_command(actions: torch.Tensor, cfg: ActionConfig) -> torch.Tensor:
   """(N, 2) raw actions -> (N, 2) commands [v, w] (see ``ActionConfig``)."""
   s = torch.tanh(actions) if cfg.mode == "tanh" else actions.clamp(-1.0, 1.0)
-  return torch.stack([0.5 * cfg.v_max * (1.0 + s[:, 0]), cfg.w_max * s[:, 1]], dim=-1)
+  v = 0.5 * cfg.v_max * (1.0 + s[:, 0])
+  if cfg.v_deadband > 0.0:
+    v = torch.where(v < cfg.v_deadband, torch.zeros_like(v), v)
+  return torch.stack([v, cfg.w_max * s[:, 1]], dim=-1)
 
 
 @dataclass(frozen=True)

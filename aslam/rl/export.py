@@ -6,6 +6,7 @@ The exported module computes, for a batch of B observations and the GRU state:
     y, h'  = GRU(x, h)                              (one step)
     a      = MLP(y)                                 (the Gaussian mean: deterministic action)
     cmd    = [v_max / 2 * (1 + s(a0)), w_max * s(a1)],  s = tanh or clip(., -1, 1) as in training
+             (v below the action's v_deadband becomes 0)
 
 inputs ``obs`` (B, obs_dim) float32 and ``h_in`` (layers, B, hidden); outputs ``cmd`` (B, 2) =
 (v m/s, w rad/s) ready for the robot, ``actions`` (B, 2) the raw actions and ``h_out``. Start
@@ -76,6 +77,7 @@ class ExportedActor(nn.Module):
     self.use_tanh = action.mode == "tanh"
     self.v_half = 0.5 * float(action.v_max)
     self.w_max = float(action.w_max)
+    self.v_deadband = float(action.v_deadband)
     self.obs_dim = int(actor.obs_dim)
     self.hidden_size = int(rnn.hidden_size)
     self.num_layers = int(rnn.num_layers)
@@ -89,7 +91,10 @@ class ExportedActor(nn.Module):
     y, h_out = self.rnn(x.unsqueeze(0), h_in)
     a = self.mean(self.mlp(y.squeeze(0)))
     s = torch.tanh(a) if self.use_tanh else torch.clamp(a, -1.0, 1.0)
-    cmd = torch.stack([self.v_half * (1.0 + s[:, 0]), self.w_max * s[:, 1]], dim=-1)
+    v = self.v_half * (1.0 + s[:, 0])
+    if self.v_deadband > 0.0:  # ActionConfig.v_deadband
+      v = torch.where(v < self.v_deadband, torch.zeros_like(v), v)
+    cmd = torch.stack([v, self.w_max * s[:, 1]], dim=-1)
     return cmd, a, h_out
 
   def initial_state(self, batch: int = 1) -> torch.Tensor:
@@ -398,7 +403,12 @@ def export(
       "hidden": {"layers": model.num_layers, "size": model.hidden_size},
       "inputs": inputs,
       "outputs": {"cmd": ["batch", 2], "actions": ["batch", 2], "h_out": [model.num_layers, "batch", model.hidden_size]},
-      "action_mapping": {"mode": cfg.env.action.mode, "v_max": cfg.env.action.v_max, "w_max": cfg.env.action.w_max},
+      "action_mapping": {
+        "mode": cfg.env.action.mode,
+        "v_max": cfg.env.action.v_max,
+        "w_max": cfg.env.action.w_max,
+        "v_deadband": cfg.env.action.v_deadband,
+      },
       "lidar": {"n_beams": n_beams, "fov": cfg.env.sim.lidar.fov, "min_range": cfg.env.sim.lidar.min_range, "max_range": cfg.env.sim.lidar.max_range},
       "uncertainty": infos["config"]["env"]["uncertainty"],
     }

@@ -171,6 +171,9 @@ class ImitateConfig:
   def __post_init__(self) -> None:
     if self.env.variant != "map":
       raise ValueError(f"aslam imitate trains the map variant (--variant map), got {self.env.variant!r}")
+    scene = str(self.env.sim.scene)
+    if scene.split(":")[:2] == ["procedural", "test"]:
+      raise ValueError(f"aslam imitate trains on procedural training layouts (--scene procedural[:train[:N]]), never on the held-out {scene!r}")
     if self.save_interval < 1:
       raise ValueError(f"save_interval must be >= 1, got {self.save_interval}")
     if not (math.isfinite(self.time_limit_min) and self.time_limit_min >= 0):

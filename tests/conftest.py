@@ -20,9 +20,13 @@ import warp as wp
 wp.config.log_level = wp.LOG_WARNING
 
 LONG_FIRST = (
+  "test_map_script.py",
   "test_generalization_script.py",
   "test_bench.py",
   "test_paper_run.py",
+  "test_imitate.py",
+  "test_slam.py",
+  "test_frontier_hint.py",
   "test_consistency.py",
   "test_bridge.py",
   "test_layouts.py",

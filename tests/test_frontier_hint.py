@@ -16,7 +16,7 @@ from aslam.sim import SimConfig
 
 
 def _cfg(hint: bool, n: int = 2) -> EnvConfig:
-  sim = SimConfig(scene="procedural", num_envs=n, seed=5, device="cpu")
+  sim = SimConfig(scene="procedural:train:8", num_envs=n, seed=5, device="cpu")  # 8 layouts: the default 256 take ~30 s to generate
   return EnvConfig(sim=sim, variant="map", map_obs=MapObsConfig(frontier_hint=hint), auto_reset=False)
 
 

@@ -48,6 +48,9 @@ def test_config_is_checked():
     DaggerConfig(beta_end=1.5)
   with pytest.raises(ValueError, match="map variant"):
     ImitateConfig(env=EnvConfig(variant="uncertainty"))
+  held_out = dataclasses.replace(ImitateConfig().env, sim=SimConfig(scene="procedural:test:20", num_envs=4))
+  with pytest.raises(ValueError, match="never on the held-out"):
+    ImitateConfig(env=held_out)
 
 
 @pytest.fixture(scope="module")
@@ -57,7 +60,7 @@ def tiny_run(tmp_path_factory):
     dagger=DaggerConfig(
       iterations=16, steps_per_iter=8, episode_steps=64, segment_steps=8, beta_iterations=8, beta_end=0.5, updates_per_iter=6, learning_rate=1e-3
     ),
-    env=dataclasses.replace(ImitateConfig().env, sim=SimConfig(scene="procedural", num_envs=4, seed=3, device="cpu")),
+    env=dataclasses.replace(ImitateConfig().env, sim=SimConfig(scene="procedural:train:16", num_envs=4, seed=3, device="cpu")),
     log_root=str(root),
     run_name="tiny",
     save_interval=100,
@@ -73,12 +76,12 @@ def test_tiny_recipe_loss_falls(tiny_run):
   first = sum(r["loss"] for r in log[:3]) / 3
   last = sum(r["loss"] for r in log[-3:]) / 3
   assert last < 0.8 * first, (first, last)
-  # held-out states (other layouts: another seed), driven and labelled by the expert: the learner's
+  # held-out states (the held-out test layouts), driven and labelled by the expert: the learner's
   # scaled commands agree with the expert's better than the best constant policy on those very states
   # (the targets' mean: no constant does better in squared error)
   actor, tcfg, _ = load_policy(run_dir / "model_0.pt")
   assert tcfg.env.map_obs.frontier_hint  # the recipe's default: the frontier planner's hint in the observation
-  env = ActiveSlamEnv(dataclasses.replace(tcfg.env, sim=dataclasses.replace(tcfg.env.sim, seed=99, num_envs=4), auto_reset=False))
+  env = ActiveSlamEnv(dataclasses.replace(tcfg.env, sim=dataclasses.replace(tcfg.env.sim, scene="procedural:test:4", seed=99, num_envs=4), auto_reset=False))
   chunk = label_rollout(env, FrontierAgent(cfg.expert), actor, steps=32)
   with torch.no_grad():
     loss, u = bc_loss(actor, chunk, tcfg.env.action)

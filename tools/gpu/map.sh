@@ -24,6 +24,7 @@ PY=${PY:-python}
 if [ "${TINY:-0}" = "1" ]; then
   NUM_ENVS=${NUM_ENVS:-2}; IMITATE_IT=${IMITATE_IT:-2}; CHUNK=4; EPISODE=8; PPO_IT=${PPO_IT:-1}; STEPS=4; MB=1; WARMUP=1
   EVAL_RUNS=1; EVAL_STEPS=${EVAL_STEPS:-3}; DEVICE="--device cpu"; SCENES=${SCENES_TINY:-procedural:test:1}; MIN_S=5
+  TRAIN_SCENE=${TRAIN_SCENE:-procedural:train:8}  # a bank of 8 training layouts (the default 256 take ~30 s to generate)
 else
   NUM_ENVS=${NUM_ENVS:-1024}; IMITATE_IT=${IMITATE_IT:-300}; CHUNK=${CHUNK:-32}; EPISODE=${EPISODE:-640}; PPO_IT=${PPO_IT:-150}; STEPS=${STEPS:-128}
   MB=${MB:-8}; WARMUP=${WARMUP:-10}; EVAL_RUNS=${EVAL_RUNS:-100}; EVAL_STEPS=${EVAL_STEPS:-3000}; DEVICE=""; MIN_S=${MIN_S:-90}
@@ -41,7 +42,8 @@ imitated() {  # DAgger iterations behind the run's checkpoints (all of them once
   $PY -c "from aslam.rl.checkpoint import load_checkpoint as l; print(((l('$RUNS/map/model_0.pt').get('infos') or {}).get('imitate') or {}).get('iteration', 0))" 2>/dev/null || echo 0
 }
 HINTF=""; [ "${HINT:-1}" = "1" ] && HINTF="--env.map-obs.frontier-hint"   # the frontier planner's view in the observation (docs/imitation.md)
-common="--scene procedural --variant map --env.privileged-critic $HINTF --num-envs $NUM_ENVS --log-root $RUNS $DEVICE"
+TRAIN_SCENE=${TRAIN_SCENE:-procedural}
+common="--scene $TRAIN_SCENE --variant map --env.privileged-critic $HINTF --num-envs $NUM_ENVS --log-root $RUNS $DEVICE"
 
 # --- 1. imitation ----------------------------------------------------------------------------
 k=$(imitated)

@@ -81,7 +81,9 @@ def test_tiny_recipe_loss_falls(tiny_run):
   # (the targets' mean: no constant does better in squared error)
   actor, tcfg, _ = load_policy(run_dir / "model_0.pt")
   assert tcfg.env.map_obs.frontier_hint  # the recipe's default: the frontier planner's hint in the observation
-  env = ActiveSlamEnv(dataclasses.replace(tcfg.env, sim=dataclasses.replace(tcfg.env.sim, scene="procedural:test:4", seed=99, num_envs=4), auto_reset=False))
+  env = ActiveSlamEnv(
+    dataclasses.replace(tcfg.env, sim=dataclasses.replace(tcfg.env.sim, scene="procedural:test:4", seed=99, num_envs=4), auto_reset=False)
+  )
   chunk = label_rollout(env, FrontierAgent(cfg.expert), actor, steps=32)
   with torch.no_grad():
     loss, u = bc_loss(actor, chunk, tcfg.env.action)

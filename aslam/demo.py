@@ -78,7 +78,8 @@ _EVAL_SET = ("episode_length", "auto_reset", "collision_range", "terminate_on_co
 def _comparable(cfg):
   """``cfg`` with everything that may differ between agents sharing one evaluation env blanked: what
   the evaluation sets (scene, worlds, seed, device, layouts, randomization, contact capacity, SLAM grid, episode rules),
-  the reward, and the variant's own additions (map crops, privileged critic group)."""
+  the reward, the action mapping (each agent maps its own actions to the commands the env is given) and
+  the variant's own additions (map crops, privileged critic group)."""
   from aslam.env.config import EnvConfig
 
   d = EnvConfig()
@@ -96,7 +97,9 @@ def _comparable(cfg):
   )
   slam = dataclasses.replace(cfg.warp_slam, grid_size=d.warp_slam.grid_size, grid_origin=d.warp_slam.grid_origin)
   blank = {k: getattr(d, k) for k in _EVAL_SET}
-  return dataclasses.replace(cfg, sim=sim, warp_slam=slam, variant="uncertainty", map_obs=d.map_obs, privileged_critic=False, **blank)
+  return dataclasses.replace(
+    cfg, sim=sim, warp_slam=slam, variant="uncertainty", map_obs=d.map_obs, privileged_critic=False, action=d.action, **blank
+  )
 
 
 def shared_env_config(agents):

@@ -195,3 +195,25 @@ def test_bad_gif_arguments_are_one_line(tmp_path, monkeypatch, capsys, args, mat
   err = capsys.readouterr().err
   assert e.value.code == 2 and match in err and len(err.strip().splitlines()) == 1, err
   assert list(tmp_path.iterdir()) == []
+
+
+def test_agents_with_other_action_mappings_share_an_env_other_sensors_do_not():
+  """Each agent maps its own actions to commands (the env is given commands), so a policy with a dead
+  band shares the env of one without; a different lidar is something the agent sees: no shared env."""
+  import dataclasses as dc
+
+  from aslam.demo import shared_env_config
+  from aslam.env.config import ActionConfig, EnvConfig
+
+  class _A:
+    def __init__(self, cfg):
+      self.cfg = cfg
+
+    def base_env_config(self):
+      return self.cfg
+
+  base = EnvConfig()
+  deadband = dc.replace(base, action=ActionConfig(v_deadband=0.04))
+  assert shared_env_config([_A(deadband), _A(base)]) is not None
+  lidar = dc.replace(base, sim=dc.replace(base.sim, lidar=dc.replace(base.sim.lidar, n_beams=64)))
+  assert shared_env_config([_A(lidar), _A(base)]) is None

@@ -62,6 +62,7 @@ from aslam.rl.config import PolicyConfig, PPOConfig, RunConfig, TrainConfig, res
 from aslam.rl.runner import AslamRunner
 from aslam.rl.train import checkpoint_infos
 from aslam.sim import SimConfig
+from aslam.sim.layouts import is_procedural, parse_procedural
 
 __all__ = ["DaggerConfig", "ImitateConfig", "imitate", "command_target", "bc_loss", "action_target", "label_rollout", "Chunk"]
 
@@ -172,7 +173,7 @@ class ImitateConfig:
     if self.env.variant != "map":
       raise ValueError(f"aslam imitate trains the map variant (--variant map), got {self.env.variant!r}")
     scene = str(self.env.sim.scene)
-    if scene.split(":")[:2] == ["procedural", "test"]:
+    if is_procedural(scene) and parse_procedural(scene, self.env.sim.layouts)[0] == "test":
       raise ValueError(f"aslam imitate trains on procedural training layouts (--scene procedural[:train[:N]]), never on the held-out {scene!r}")
     if self.save_interval < 1:
       raise ValueError(f"save_interval must be >= 1, got {self.save_interval}")

@@ -15,7 +15,7 @@ from aslam.slam import SlamConfig
 from aslam.slam.toy import ToySlamConfig
 from aslam.uncertainty import UncertaintyConfig
 
-__all__ = ["ActionConfig", "CurriculumConfig", "EnvConfig", "action_to_command", "obs_dim", "map_obs_shape"]
+__all__ = ["ActionConfig", "CurriculumConfig", "EnvConfig", "action_to_command", "map_obs_shape", "obs_dim", "squashed_to_command"]
 
 
 @dataclass(frozen=True)
@@ -52,10 +52,17 @@ class ActionConfig:
 def action_to_command(actions: torch.Tensor, cfg: ActionConfig) -> torch.Tensor:
   """(N, 2) raw actions -> (N, 2) commands [v, w] (see ``ActionConfig``)."""
   s = torch.tanh(actions) if cfg.mode == "tanh" else actions.clamp(-1.0, 1.0)
-  v = 0.5 * cfg.v_max * (1.0 + s[:, 0])
-  if cfg.v_deadband > 0.0:
-    v = torch.where(v < cfg.v_deadband, torch.zeros_like(v), v)
-  return torch.stack([v, cfg.w_max * s[:, 1]], dim=-1)
+  return squashed_to_command(s, cfg.v_max, cfg.w_max, cfg.v_deadband)
+
+
+def squashed_to_command(s: torch.Tensor, v_max: float, w_max: float, v_deadband: float) -> torch.Tensor:
+  """(N, 2) squashed actions in [-1, 1] -> (N, 2) commands [v, w]: the scaling and dead band of
+  ``action_to_command``, in plain arguments so that the exported actor (TorchScript, ONNX) runs the
+  same code (aslam.rl.export)."""
+  v = 0.5 * v_max * (1.0 + s[:, 0])
+  if v_deadband > 0.0:
+    v = torch.where(v < v_deadband, torch.zeros_like(v), v)
+  return torch.stack([v, w_max * s[:, 1]], dim=-1)
 
 
 @dataclass(frozen=True)

@@ -38,7 +38,7 @@ import torch.nn as nn
 from rsl_rl.utils import resolve_class
 from tensordict import TensorDict
 
-from aslam.env.config import ActionConfig
+from aslam.env.config import ActionConfig, squashed_to_command
 from aslam.env.map_obs import MapObsConfig, map_channels, map_shape
 from aslam.rl.checkpoint import CheckpointError, load_checkpoint
 from aslam.rl.config import TrainConfig, from_dict, rsl_rl_cfg
@@ -75,7 +75,7 @@ class ExportedActor(nn.Module):
     self.mlp = copy.deepcopy(actor.mlp).cpu()
     self.mean = actor.distribution.as_deterministic_output_module() if actor.distribution is not None else nn.Identity()
     self.use_tanh = action.mode == "tanh"
-    self.v_half = 0.5 * float(action.v_max)
+    self.v_max = float(action.v_max)
     self.w_max = float(action.w_max)
     self.v_deadband = float(action.v_deadband)
     self.obs_dim = int(actor.obs_dim)
@@ -91,11 +91,7 @@ class ExportedActor(nn.Module):
     y, h_out = self.rnn(x.unsqueeze(0), h_in)
     a = self.mean(self.mlp(y.squeeze(0)))
     s = torch.tanh(a) if self.use_tanh else torch.clamp(a, -1.0, 1.0)
-    v = self.v_half * (1.0 + s[:, 0])
-    if self.v_deadband > 0.0:  # ActionConfig.v_deadband
-      v = torch.where(v < self.v_deadband, torch.zeros_like(v), v)
-    cmd = torch.stack([v, self.w_max * s[:, 1]], dim=-1)
-    return cmd, a, h_out
+    return squashed_to_command(s, self.v_max, self.w_max, self.v_deadband), a, h_out
 
   def initial_state(self, batch: int = 1) -> torch.Tensor:
     """The zero GRU state of an episode start."""

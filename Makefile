@@ -10,11 +10,15 @@ STAMP := $(VENV)/.installed
 
 .PHONY: demo test test-fast lint bench clean scenes
 
+# pip byte-compiles every file it installs (torch alone has thousands), which was most of the set-up
+# time: --no-compile skips that, and Python writes the .pyc of what is imported on first use (so
+# PYTHONDONTWRITEBYTECODE, set in some containers, is not passed on to the commands below).
+unexport PYTHONDONTWRITEBYTECODE
+
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q "$(TORCH_SPEC)"
-	$(PY) -m pip install -q -e ".[dev]"
+	$(PY) -m pip install -q --no-compile "$(TORCH_SPEC)"
+	$(PY) -m pip install -q --no-compile -e ".[dev]"
 	touch $(STAMP)
 
 demo: $(STAMP)

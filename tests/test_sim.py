@@ -610,3 +610,22 @@ def test_outputs_are_stable_views(sim):
     sim.step(torch.zeros(8, 3))
   with pytest.raises(ValueError, match="poses"):
     sim.reset(torch.tensor([0, 1]), torch.zeros(3, 3))
+
+
+def test_mjwarp_pair_lookup_runs_as_plain_python_with_the_same_indices():
+  """aslam.sim.mjwarp_host: MuJoCo-Warp's host-side pair lookup calls the function's Python body."""
+  from mujoco_warp._src import collision_convex, collision_primitive
+  from mujoco_warp._src import math as mjmath
+  from mujoco_warp._src.types import GeomType
+
+  from aslam.sim import mjwarp_host
+
+  assert sorted(mjwarp_host.installed()) == sorted(mjwarp_host._MODULES), "importing aslam.sim.sim installs it"
+  assert mjwarp_host.install() == [], "a second install changes nothing"
+  n = len(GeomType)
+  for i in range(n):
+    for j in range(n):
+      want = mjmath.upper_trid_index(n, i, j)  # the wp.func, called from Python as before
+      assert collision_convex.upper_trid_index(n, i, j) == want == collision_primitive.upper_trid_index(n, i, j)
+  # the kernels' function is untouched: it is still the wp.func that MuJoCo-Warp's kernels compile
+  assert type(mjmath.upper_trid_index).__name__ == "Function" and collision_convex.upper_trid_index is mjmath.upper_trid_index.func

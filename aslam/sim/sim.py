@@ -26,12 +26,15 @@ from aslam.scenes.registry import SceneLimits, compose_scene
 from aslam.sim import contacts as C
 from aslam.sim import kernels as K
 from aslam.sim import layouts as L
+from aslam.sim import mjwarp_host
 from aslam.sim.layouts import LayoutPoolConfig, is_procedural
 from aslam.sim.randomize import RandomizationConfig, Randomizer
 from aslam.sim.spawn import spawn_candidates
 from aslam.warp_util import GraphRunner, default_device, default_num_envs, torch_device
 
 __all__ = ["SimConfig", "BatchSim", "SimOverflowError"]
+
+mjwarp_host.install()  # MuJoCo-Warp's per-step pair lookup without Warp's Python-call overhead
 
 
 MAX_NUM_ENVS = 1 << 20

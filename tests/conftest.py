@@ -6,7 +6,8 @@ are fast. Simulators are built once per test module (``scope="module"`` fixtures
 
 ``make test`` runs the files in two pytest-xdist workers (``--dist loadfile``); Warp's kernel
 cache is safe to share (each process builds in a folder of its own and renames it into place).
-The longest files are handed out first (``LONG_FIRST``), so that both workers finish together.
+The longest files are handed out first (``LONG_FIRST``; xdist keeps that order: ``pytest_configure``),
+so that both workers finish together.
 """
 
 from __future__ import annotations
@@ -41,6 +42,13 @@ if os.environ.get("PYTEST_XDIST_WORKER"):
   import torch
 
   torch.set_num_threads(1)  # two workers on two cores: one thread each, no oversubscription
+
+
+def pytest_configure(config) -> None:
+  # pytest-xdist hands out the files with the most tests first unless told to keep the collection's
+  # order (--no-loadscope-reorder); that left the longest files, which have one or two tests, to the end
+  if hasattr(config.option, "loadscopereorder"):
+    config.option.loadscopereorder = False
 
 
 def pytest_collection_modifyitems(session, config, items) -> None:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 import subprocess
-import sys
 import tarfile
 from pathlib import Path
 
@@ -14,9 +13,9 @@ REPO = Path(__file__).resolve().parent.parent
 
 
 @pytest.mark.slow
-def test_generalization_script_tiny(tmp_path):
+def test_generalization_script_tiny(tmp_path, warm_python):
   env = dict(os.environ, TINY="1", OUT=str(tmp_path / "out"), RUNS=str(tmp_path / "runs"), EVALS=str(tmp_path / "eval"))
-  env["PY"] = f"env PYTHONPATH={REPO} {sys.executable}"
+  env["PY"] = f"env PYTHONPATH={REPO} {warm_python}"
   env["SCENES_TINY"] = "procedural:test:2"
   r = subprocess.run(["bash", str(REPO / "tools/gpu/generalization.sh")], cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
   assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]

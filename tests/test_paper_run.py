@@ -12,7 +12,6 @@ from __future__ import annotations
 import os
 import shutil
 import subprocess
-import sys
 import tarfile
 from pathlib import Path
 
@@ -21,9 +20,9 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _paper(tmp: Path, cwd: Path, **env: str) -> str:
+def _paper(tmp: Path, cwd: Path, py: str, **env: str) -> str:
   e = {
-    **os.environ, "TINY": "1", "PY": sys.executable, "PYTHONPATH": str(ROOT), "BUDGET": "500", "RESERVE": "10",
+    **os.environ, "TINY": "1", "PY": py, "PYTHONPATH": str(ROOT), "BUDGET": "500", "RESERVE": "10",
     "OUT": str(tmp / "out"), "RUNS": str(tmp / "runs"), "EVALS": str(tmp / "eval"), **env,
   }  # fmt: skip
   r = subprocess.run(["bash", str(ROOT / "tools/gpu/paper.sh")], cwd=cwd, env=e, capture_output=True, text=True, timeout=480)
@@ -32,10 +31,10 @@ def _paper(tmp: Path, cwd: Path, **env: str) -> str:
 
 
 @pytest.mark.slow
-def test_paper_script_trains_resumes_on_a_fresh_machine_and_evaluates(tmp_path: Path):
+def test_paper_script_trains_resumes_on_a_fresh_machine_and_evaluates(tmp_path: Path, warm_python: str):
   work = tmp_path / "work"
   work.mkdir()
-  log = _paper(tmp_path / "a", work, VARIANTS="uncertainty", TARGET_STEPS="8", EVAL_STEPS="3")
+  log = _paper(tmp_path / "a", work, warm_python, VARIANTS="uncertainty", TARGET_STEPS="8", EVAL_STEPS="3")
   assert "uncertainty: now at iteration 1" in log and "packed evaluations" in log
   assert "Traceback" not in log, log
   packed = tmp_path / "a" / "out" / "run_uncertainty.tgz"
@@ -45,7 +44,7 @@ def test_paper_script_trains_resumes_on_a_fresh_machine_and_evaluates(tmp_path: 
   # a fresh machine: only the packed run is carried in (.resume/), the target is one iteration more
   (work / ".resume").mkdir()
   shutil.copy(packed, work / ".resume" / "uncertainty.tgz")
-  log2 = _paper(tmp_path / "b", work, VARIANTS="uncertainty", TARGET_STEPS="16", EVAL_STEPS="2")
+  log2 = _paper(tmp_path / "b", work, warm_python, VARIANTS="uncertainty", TARGET_STEPS="16", EVAL_STEPS="2")
   assert "resuming from the carried checkpoint (iteration 1)" in log2 and "now at iteration 2" in log2, log2
   assert "resumed from" in log2 and "[2/2]" in log2
   # the results page from the script's outputs

@@ -1,0 +1,157 @@
+"""A Python that starts warm: for the tests of the GPU scripts, which run many short CLI commands.
+
+Each `python -m aslam ...` pays about 8 s of CPU importing torch, Warp, MuJoCo-Warp and tensordict
+before it does anything; the tiny runs of ``tools/gpu/*.sh`` then take a second or two. This module
+imports those once, in a server, and runs every command in a fork of it:
+
+  python tests/warm_python.py serve SOCKET      # the server (the ``warm_python`` fixture starts it)
+  python tests/warm_python.py run SOCKET ARGS   # what a script runs as `$PY ARGS`: `-m aslam ...`, `-c CODE` or `FILE ...`
+
+The client hands the server its argument list, working directory, environment and its stdin, stdout
+and stderr (as file descriptors over the Unix socket), forwards SIGTERM, SIGINT and SIGHUP to the
+command, and exits with the command's status (128 + the signal when a signal ended it). The command,
+a fork of the server, runs as `python ARGS` would: `sys.argv`, `sys.path[0]`, `__main__`, the
+working directory and the environment are the client's. A fork ends itself when its client goes
+away (a `timeout -k` that killed the client). Nothing here is part of the package: it only makes
+the script tests cheaper, and every command still runs the package's real entry points.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import struct
+import sys
+
+PRELOAD = ("torch", "warp", "mujoco_warp", "tensordict", "rsl_rl.runners", "aslam.cli", "aslam.env", "aslam.eval.run")
+
+
+def _send(sock: socket.socket, data: bytes) -> None:
+  sock.sendall(struct.pack("!I", len(data)) + data)
+
+
+def _recv(sock: socket.socket) -> bytes | None:
+  head = _recv_exact(sock, 4)
+  return None if head is None else _recv_exact(sock, struct.unpack("!I", head)[0])
+
+
+def _recv_exact(sock: socket.socket, n: int) -> bytes | None:
+  buf = b""
+  while len(buf) < n:
+    chunk = sock.recv(n - len(buf))
+    if not chunk:
+      return None
+    buf += chunk
+  return buf
+
+
+def _command(conn: socket.socket, fds: list[int], req: dict) -> None:
+  """In the fork: become `python ARGS` with the client's stdio, directory and environment, then report."""
+  import runpy
+  import threading
+  import traceback
+
+  for target, fd in enumerate(fds):
+    os.dup2(fd, target)
+    os.close(fd)
+  os.chdir(req["cwd"])
+  os.environ.clear()
+  os.environ.update(req["env"])
+  for stream in (sys.stdout, sys.stderr):
+    stream.reconfigure(line_buffering=True, write_through=bool(os.environ.get("PYTHONUNBUFFERED")))
+  for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP, signal.SIGCHLD):
+    signal.signal(sig, signal.SIG_DFL)
+  _send(conn, str(os.getpid()).encode())
+
+  def _watch() -> None:  # the client went away (killed): so does the command
+    while conn.recv(1):
+      pass
+    os.kill(os.getpid(), signal.SIGKILL)
+
+  threading.Thread(target=_watch, daemon=True).start()
+  args = req["argv"]
+  code = 0
+  try:
+    if args[:1] == ["-c"]:
+      sys.argv = ["-c", *args[2:]]
+      sys.path[0] = ""
+      exec(compile(args[1], "<string>", "exec"), {"__name__": "__main__", "__builtins__": __builtins__})
+    elif args[:1] == ["-m"]:
+      sys.argv = [args[1], *args[2:]]
+      sys.path[0] = req["cwd"]
+      runpy.run_module(args[1], run_name="__main__", alter_sys=True)
+    else:
+      sys.argv = list(args)
+      sys.path[0] = os.path.dirname(os.path.abspath(args[0]))
+      runpy.run_path(args[0], run_name="__main__")
+  except SystemExit as e:
+    code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+    if not isinstance(e.code, int) and e.code is not None:
+      print(e.code, file=sys.stderr)
+  except BaseException:
+    traceback.print_exc()
+    code = 1
+  try:
+    sys.stdout.flush()
+    sys.stderr.flush()
+    _send(conn, str(code).encode())
+  finally:
+    os._exit(code)
+
+
+def serve(path: str) -> None:
+  import importlib
+
+  for name in PRELOAD:
+    importlib.import_module(name)
+  signal.signal(signal.SIGCHLD, signal.SIG_IGN)  # forks are reaped by the kernel
+  srv = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+  srv.bind(path + ".tmp")
+  os.replace(path + ".tmp", path)  # the socket appears when the server is ready
+  srv.listen(16)
+  while True:
+    conn, _ = srv.accept()
+    msg, fds, _, _ = socket.recv_fds(conn, 1 << 20, 3)
+    length = struct.unpack("!I", msg[:4])[0]
+    data = msg[4:]
+    while len(data) < length:
+      data += conn.recv(length - len(data))
+    sys.stdout.flush()
+    sys.stderr.flush()
+    if os.fork() == 0:
+      srv.close()
+      _command(conn, fds, json.loads(data))
+    for fd in fds:
+      os.close(fd)
+    conn.close()
+
+
+def run(path: str, args: list[str]) -> int:
+  sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+  sock.connect(path)
+  data = json.dumps({"argv": args, "cwd": os.getcwd(), "env": dict(os.environ)}).encode()
+  socket.send_fds(sock, [struct.pack("!I", len(data)) + data], [0, 1, 2])
+  pid = int(_recv(sock))
+  got: list[int] = []
+
+  def forward(signum, _frame) -> None:
+    got.append(signum)
+    os.kill(pid, signum)
+
+  for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
+    signal.signal(sig, forward)
+  reply = _recv(sock)
+  if reply is None:  # ended by a signal before it could report
+    return 128 + (got[-1] if got else signal.SIGKILL)
+  return int(reply)
+
+
+if __name__ == "__main__":
+  if len(sys.argv) >= 3 and sys.argv[1] == "serve":
+    serve(sys.argv[2])
+  elif len(sys.argv) >= 4 and sys.argv[1] == "run":
+    sys.exit(run(sys.argv[2], sys.argv[3:]))
+  else:
+    sys.exit("usage: warm_python.py serve SOCKET | run SOCKET (-m MODULE | -c CODE | FILE) [ARGS...]")

@@ -44,33 +44,6 @@ if os.environ.get("PYTEST_XDIST_WORKER"):
   torch.set_num_threads(1)  # two workers on two cores: one thread each, no oversubscription
 
 
-COLD_CACHE_MODULES = 40
-"""Fewer compiled modules than this in Warp's cache: the cache is cold, precompile first (tests/precompile.py)."""
-
-
-@pytest.hookimpl(tryfirst=True)
-def pytest_sessionstart(session) -> None:
-  """On a cold Warp cache, compile the suite's common kernels on both cores before the workers start."""
-  if os.environ.get("PYTEST_XDIST_WORKER") or os.environ.get("ASLAM_TESTS_NO_PRECOMPILE"):
-    return
-  import subprocess
-  import sys
-  import time
-  from pathlib import Path
-
-  wp.init()
-  cache = Path(wp.config.kernel_cache_dir)
-  if cache.is_dir() and sum(1 for p in cache.iterdir() if p.is_dir()) >= COLD_CACHE_MODULES:
-    return
-  here = Path(__file__).resolve().parent
-  env = {**os.environ, "PYTHONPATH": str(here.parent)}
-  t = time.monotonic()
-  quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}
-  jobs = [subprocess.Popen([sys.executable, str(here / "precompile.py"), j], env=env, **quiet) for j in "AB"]
-  codes = [j.wait() for j in jobs]  # a failure is left to the tests, which compile what is missing and say what broke
-  print(f"\nWarp cache {cache} was cold: precompiled in {time.monotonic() - t:.0f} s (status {codes})", file=sys.stderr)
-
-
 def pytest_configure(config) -> None:
   # pytest-xdist hands out the files with the most tests first unless told to keep the collection's
   # order (--no-loadscope-reorder); that left the longest files, which have one or two tests, to the end

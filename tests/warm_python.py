@@ -104,7 +104,8 @@ def _command(conn: socket.socket, fds: list[int], req: dict) -> None:
 def serve(path: str) -> None:
   import importlib
 
-  for name in PRELOAD:
+  preload = os.environ.get("WARM_PYTHON_PRELOAD")  # a comma-separated list instead of PRELOAD ("": none)
+  for name in PRELOAD if preload is None else [n for n in preload.split(",") if n]:
     importlib.import_module(name)
   signal.signal(signal.SIGCHLD, signal.SIG_IGN)  # forks are reaped by the kernel
   srv = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)

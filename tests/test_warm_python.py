@@ -1,0 +1,61 @@
+"""tests/warm_python.py, the GPU-script tests' warm `PY`: a command in a fork behaves as `python ARGS`."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+HERE = Path(__file__).resolve().parent
+
+
+@pytest.fixture(scope="module")
+def client(tmp_path_factory):
+  sock = tmp_path_factory.mktemp("wp") / "s.sock"
+  server = subprocess.Popen([sys.executable, str(HERE / "warm_python.py"), "serve", str(sock)], env={**os.environ, "WARM_PYTHON_PRELOAD": "json"})
+  while not sock.exists():
+    assert server.poll() is None
+    time.sleep(0.05)
+  yield [sys.executable, str(HERE / "warm_python.py"), "run", str(sock)]
+  server.terminate()
+  server.wait(timeout=10)
+
+
+def test_argv_cwd_env_stdio_and_status_are_the_clients(client, tmp_path):
+  code = "import os, sys; print(sys.argv, os.getcwd(), os.environ['WP_X']); print('err', file=sys.stderr); sys.exit(int(sys.argv[1]))"
+  r = subprocess.run([*client, "-c", code, "7"], cwd=tmp_path, env={**os.environ, "WP_X": "x1"}, capture_output=True, text=True, timeout=30)
+  assert r.returncode == 7 and r.stdout.strip() == f"['-c', '7'] {tmp_path} x1" and r.stderr.strip() == "err"
+  script = tmp_path / "s.py"
+  script.write_text("import sys\nprint(__name__, sys.argv[1:], sys.path[0])\nraise RuntimeError('boom')\n")
+  r = subprocess.run([*client, str(script), "a"], cwd=tmp_path, capture_output=True, text=True, timeout=30)
+  assert r.returncode == 1 and r.stdout.strip() == f"__main__ ['a'] {tmp_path}" and "RuntimeError: boom" in r.stderr
+  (tmp_path / "wpmod.py").write_text("import sys\nprint(__name__, sys.argv[1:])\n")
+  r = subprocess.run([*client, "-m", "wpmod", "b"], cwd=tmp_path, capture_output=True, text=True, timeout=30)
+  assert r.returncode == 0 and r.stdout.strip() == "__main__ ['b']"
+
+
+def test_sigterm_reaches_the_command_and_a_killed_client_takes_it_along(client, tmp_path):
+  mark = tmp_path / "pid"
+  code = f"import os, time; open({str(mark)!r}, 'w').write(str(os.getpid())); time.sleep(60)"
+  p = subprocess.Popen([*client, "-c", code])
+  while not mark.exists() or not mark.read_text():
+    time.sleep(0.05)
+  child = int(mark.read_text())
+  p.send_signal(signal.SIGTERM)
+  assert p.wait(timeout=10) == 128 + signal.SIGTERM
+  mark.unlink()
+  p = subprocess.Popen([*client, "-c", code])
+  while not mark.exists() or not mark.read_text():
+    time.sleep(0.05)
+  child = int(mark.read_text())
+  p.kill()  # SIGKILL cannot be forwarded: the command notices its client is gone
+  p.wait(timeout=10)
+  deadline = time.monotonic() + 10
+  while Path(f"/proc/{child}").exists() and time.monotonic() < deadline:
+    time.sleep(0.05)
+  assert not Path(f"/proc/{child}").exists(), "the command outlived its killed client"

@@ -61,21 +61,13 @@ def warm_python(tmp_path_factory) -> str:
   """`PY` for the tests of tools/gpu/*.sh: runs `python ARGS` in a fork of a server that has imported
   torch, Warp, MuJoCo-Warp and the package once (tests/warm_python.py), instead of ~8 s of imports
   for each of the scripts' commands."""
-  import subprocess
-  import sys
-  import time
   from pathlib import Path
 
-  here = Path(__file__).resolve().parent
+  import warm_python as wpy
+
   sock = tmp_path_factory.mktemp("warm") / "py.sock"
-  env = {**os.environ, "PYTHONPATH": str(here.parent)}
-  server = subprocess.Popen([sys.executable, str(here / "warm_python.py"), "serve", str(sock)], env=env)
-  deadline = time.monotonic() + 300
-  while not sock.exists():
-    assert server.poll() is None, f"the warm Python server exited with status {server.returncode}"
-    assert time.monotonic() < deadline, "the warm Python server did not start in 300 s"
-    time.sleep(0.2)
-  yield f"{sys.executable} {here / 'warm_python.py'} run {sock}"
+  server = wpy.start(sock, {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])})
+  yield " ".join(wpy.client(sock))
   server.terminate()
   server.wait(timeout=30)
 

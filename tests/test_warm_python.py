@@ -5,23 +5,18 @@ from __future__ import annotations
 import os
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
-
-HERE = Path(__file__).resolve().parent
+import warm_python as wpy
 
 
 @pytest.fixture(scope="module")
 def client(tmp_path_factory):
   sock = tmp_path_factory.mktemp("wp") / "s.sock"
-  server = subprocess.Popen([sys.executable, str(HERE / "warm_python.py"), "serve", str(sock)], env={**os.environ, "WARM_PYTHON_PRELOAD": "json"})
-  while not sock.exists():
-    assert server.poll() is None
-    time.sleep(0.05)
-  yield [sys.executable, str(HERE / "warm_python.py"), "run", str(sock)]
+  server = wpy.start(sock, {**os.environ, "WARM_PYTHON_PRELOAD": "json"}, timeout_s=60)
+  yield wpy.client(sock)
   server.terminate()
   server.wait(timeout=10)
 
@@ -45,7 +40,6 @@ def test_sigterm_reaches_the_command_and_a_killed_client_takes_it_along(client, 
   p = subprocess.Popen([*client, "-c", code])
   while not mark.exists() or not mark.read_text():
     time.sleep(0.05)
-  child = int(mark.read_text())
   p.send_signal(signal.SIGTERM)
   assert p.wait(timeout=10) == 128 + signal.SIGTERM
   mark.unlink()

@@ -23,7 +23,10 @@ import os
 import signal
 import socket
 import struct
+import subprocess
 import sys
+import time
+from pathlib import Path
 
 PRELOAD = ("torch", "warp", "mujoco_warp", "tensordict", "rsl_rl.runners", "aslam.cli", "aslam.env", "aslam.eval.run")
 
@@ -115,10 +118,13 @@ def serve(path: str) -> None:
   while True:
     conn, _ = srv.accept()
     msg, fds, _, _ = socket.recv_fds(conn, 1 << 20, 3)
-    length = struct.unpack("!I", msg[:4])[0]
-    data = msg[4:]
-    while len(data) < length:
-      data += conn.recv(length - len(data))
+    rest = _recv_exact(conn, struct.unpack("!I", msg[:4])[0] - len(msg) + 4) if len(msg) >= 4 else None
+    if rest is None or len(fds) != 3:  # a client that went away mid-request
+      for fd in fds:
+        os.close(fd)
+      conn.close()
+      continue
+    data = msg[4:] + rest
     sys.stdout.flush()
     sys.stderr.flush()
     if os.fork() == 0:
@@ -127,6 +133,25 @@ def serve(path: str) -> None:
     for fd in fds:
       os.close(fd)
     conn.close()
+
+
+def start(sock: Path, env: dict[str, str], timeout_s: float = 300.0) -> subprocess.Popen:
+  """Start a server on ``sock`` and wait until it listens (its imports done)."""
+  server = subprocess.Popen([sys.executable, str(Path(__file__).resolve()), "serve", str(sock)], env=env)
+  deadline = time.monotonic() + timeout_s
+  while not sock.exists():
+    if server.poll() is not None:
+      raise RuntimeError(f"the warm Python server exited with status {server.returncode}")
+    if time.monotonic() > deadline:
+      server.kill()
+      raise RuntimeError(f"the warm Python server did not start in {timeout_s:.0f} s")
+    time.sleep(0.05)
+  return server
+
+
+def client(sock: Path) -> list[str]:
+  """The command line that runs `python ARGS` on the server at ``sock``: append ARGS."""
+  return [sys.executable, str(Path(__file__).resolve()), "run", str(sock)]
 
 
 def run(path: str, args: list[str]) -> int:

@@ -5,12 +5,12 @@ Each collision pass of MuJoCo-Warp 4.0.0 looks up its geom-pair counts with
 ``collision_convex.convex_narrowphase`` and a dozen in ``collision_primitive``. A ``wp.func``
 called from Python resolves its overload on every call (signature binding, type matching),
 about 0.4 ms each, and then runs its Python body. On the CPU, where nothing is graph-captured,
-that was a third of a simulator step (docs/benchmarks.md, "MuJoCo-Warp's host-side pair
-lookup").
+that was about 40 % of an env step (env2, N = 2: 65-72 -> 41 ms; docs/benchmarks.md,
+"MuJoCo-Warp's host-side pair lookup").
 
 ``install()`` points those two modules' names at the same Python body, without the overload
 resolution: the arithmetic is the same, so every index, and every simulation, is unchanged
-(tests/test_sim.py checks the indices and the recorded lidar readings). Nothing else changes:
+(tests/test_sim.py checks the indices, tests/test_lidar_parity.py the recorded readings). Nothing else changes:
 no kernel of those modules uses the name (their kernels keep Warp's compiled function, which
 lives in ``mujoco_warp._src.math``), and a module whose name is no longer that ``wp.func``,
 such as a later MuJoCo-Warp, is left as it is.
@@ -23,30 +23,27 @@ __all__ = ["install", "installed"]
 _MODULES = ("mujoco_warp._src.collision_convex", "mujoco_warp._src.collision_primitive")
 
 
-def install() -> list[str]:
-  """Swap the ``wp.func`` for its Python body where it is called from the host; the modules changed."""
+def _lookup():
+  """The ``wp.func``, its Python body (None if it has none) and the modules that call it from the host."""
   import importlib
 
   from mujoco_warp._src import math as mjmath
 
   fn = mjmath.upper_trid_index
   body = getattr(fn, "func", None)
-  if not callable(body):
-    return []
-  changed = []
-  for name in _MODULES:
-    mod = importlib.import_module(name)
-    if getattr(mod, "upper_trid_index", None) is fn:
-      mod.upper_trid_index = body
-      changed.append(name)
+  return fn, (body if callable(body) else None), {n: importlib.import_module(n) for n in _MODULES}
+
+
+def install() -> list[str]:
+  """Swap the ``wp.func`` for its Python body where it is called from the host; the modules changed."""
+  fn, body, modules = _lookup()
+  changed = [n for n, mod in modules.items() if body is not None and getattr(mod, "upper_trid_index", None) is fn]
+  for n in changed:
+    modules[n].upper_trid_index = body
   return changed
 
 
 def installed() -> list[str]:
   """The modules whose ``upper_trid_index`` is the plain Python body."""
-  import importlib
-
-  from mujoco_warp._src import math as mjmath
-
-  body = getattr(mjmath.upper_trid_index, "func", None)
-  return [n for n in _MODULES if body is not None and getattr(importlib.import_module(n), "upper_trid_index", None) is body]
+  _, body, modules = _lookup()
+  return [n for n, mod in modules.items() if body is not None and getattr(mod, "upper_trid_index", None) is body]

@@ -15,7 +15,7 @@ VARIANTS=("2 substeps, mesh lidar" "2 substeps, per-world layouts" "2 substeps, 
 export PYTHONUNBUFFERED=1
 command -v nvidia-smi >/dev/null && nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
 # the former tree beside this one: its own package, this tree's assets (scenes, layouts)
-OLDDIR=$(mktemp -d /tmp/aslam_old.XXXX)
+OLDDIR=$(mktemp -d /tmp/aslam_old.XXXX); trap 'rm -rf "$OLDDIR"' EXIT
 tar -xzf "$OLD" -C "$OLDDIR" && ln -sfn "$ROOT/assets" "$OLDDIR/assets"
 bench() {  # $1 label, $2 folder the package is imported from, then extra args
   local label=$1 dir=$2; shift 2

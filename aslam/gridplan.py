@@ -36,10 +36,6 @@ import torch
 import torch.nn.functional as F
 import warp as wp
 
-from aslam.warp_build import own_module_options
-
-wp.set_module_options(own_module_options())  # aslam.warp_build: nothing unless ASLAM_MJWARP_OPT_LEVEL is set
-
 __all__ = [
   "disk_d2",
   "GridPlanner",

@@ -26,9 +26,6 @@ import torch
 import warp as wp
 
 from aslam.slam.grid import cell_walk, cell_walk_next, lidar_origin
-from aslam.warp_build import own_module_options
-
-wp.set_module_options(own_module_options())  # aslam.warp_build: nothing unless ASLAM_MJWARP_OPT_LEVEL is set
 
 __all__ = [
   "visited_cells",

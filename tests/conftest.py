@@ -14,13 +14,8 @@ from __future__ import annotations
 
 import os
 
-# MuJoCo-Warp's kernels at clang -O0, aslam's at -O2 (aslam/warp_build.py): half the cold compile of
-# the simulator, and at the tests' N (<= 8) its CPU step is launch-bound, so no slower. Set here, before
-# anything imports aslam, so that the scripts and CLIs the tests start inherit it and share the cache.
-os.environ.setdefault("ASLAM_MJWARP_OPT_LEVEL", "0")
-
-import pytest  # noqa: E402
-import warp as wp  # noqa: E402
+import pytest
+import warp as wp
 
 # Warp prints one line per module load at the default log level; keep warnings and errors.
 wp.config.log_level = wp.LOG_WARNING

@@ -15,7 +15,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1] / "aslam"
 
 LEVELS = [
-  {"warp_util", "warp_build", "se2", "safety", "gridplan"},
+  {"warp_util", "se2", "safety", "gridplan"},
   {"scenes", "usd"},
   {"lidar"},
   {"sim"},

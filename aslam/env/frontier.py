@@ -23,9 +23,6 @@ from scipy import ndimage
 from aslam.env.config import EnvConfig
 from aslam.gridplan import GridPlanner, descend_from, nearest_reached, wavefront
 from aslam.slam import MapBackend
-from aslam.warp_build import own_module_options
-
-wp.set_module_options(own_module_options())  # aslam.warp_build: nothing unless ASLAM_MJWARP_OPT_LEVEL is set
 
 __all__ = ["FrontierAgent", "FrontierConfig", "HINT_DIM"]
 

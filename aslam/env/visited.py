@@ -27,10 +27,7 @@ from __future__ import annotations
 import torch
 import warp as wp
 
-from aslam.warp_build import own_module_options
 from aslam.warp_util import PER_ENV_BLOCK_DIM, launch_stream
-
-wp.set_module_options(own_module_options())  # aslam.warp_build: nothing unless ASLAM_MJWARP_OPT_LEVEL is set
 
 __all__ = ["VisitedCells"]
 

@@ -37,9 +37,6 @@ import warp as wp
 
 from aslam.lidar.primitives import first_cross, ray_primitive, vec6f
 from aslam.lidar.scene_mesh import static_scene_triangles
-from aslam.warp_build import own_module_options
-
-wp.set_module_options(own_module_options())  # aslam.warp_build: nothing unless ASLAM_MJWARP_OPT_LEVEL is set
 
 __all__ = [
   "LidarConfig",

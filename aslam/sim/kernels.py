@@ -5,9 +5,6 @@ from __future__ import annotations
 import warp as wp
 
 from aslam.lidar.lidar import hash_seed
-from aslam.warp_build import own_module_options
-
-wp.set_module_options(own_module_options())  # aslam.warp_build: nothing unless ASLAM_MJWARP_OPT_LEVEL is set
 
 PI = wp.constant(3.14159265358979323846)
 

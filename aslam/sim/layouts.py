@@ -46,9 +46,6 @@ from aslam.scenes.maze import MazeLayout, rect_poly, rough_bumps
 from aslam.scenes.procedural import TRI_PROTOTYPES, ProceduralConfig, heldout_specs, match_prototype, train_specs
 from aslam.scenes.registry import RobotIndex, compose_scene
 from aslam.sim.layout_jobs import build_job, obstacles_2d, parallel_map, spawn_job
-from aslam.warp_build import own_module_options
-
-wp.set_module_options(own_module_options())  # aslam.warp_build: nothing unless ASLAM_MJWARP_OPT_LEVEL is set
 
 __all__ = [
   "LayoutPoolConfig",

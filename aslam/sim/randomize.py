@@ -35,9 +35,6 @@ import numpy as np
 import warp as wp
 
 from aslam.lidar.lidar import SENSOR_DROPOUT, SENSOR_NOISE, SENSOR_OUTLIER, hash_seed
-from aslam.warp_build import own_module_options
-
-wp.set_module_options(own_module_options())  # aslam.warp_build: nothing unless ASLAM_MJWARP_OPT_LEVEL is set
 
 __all__ = ["RandomizationConfig", "Randomizer", "LIMITS"]
 

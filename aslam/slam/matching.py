@@ -24,9 +24,6 @@ from __future__ import annotations
 import warp as wp
 
 from aslam.slam.grid import lidar_origin
-from aslam.warp_build import own_module_options
-
-wp.set_module_options(own_module_options())  # aslam.warp_build: nothing unless ASLAM_MJWARP_OPT_LEVEL is set
 
 
 @wp.func

@@ -37,10 +37,7 @@ import warp as wp
 from aslam.slam import grid as G
 from aslam.slam import matching as M
 from aslam.slam import window as W
-from aslam.warp_build import own_module_options
 from aslam.warp_util import PER_ENV_BLOCK_DIM, GraphRunner, default_device, torch_device
-
-wp.set_module_options(own_module_options())  # aslam.warp_build: nothing unless ASLAM_MJWARP_OPT_LEVEL is set
 
 if TYPE_CHECKING:
   from aslam.sim import BatchSim

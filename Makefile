@@ -15,10 +15,15 @@ STAMP := $(VENV)/.installed
 # PYTHONDONTWRITEBYTECODE, set in some containers, is not passed on to the commands below).
 unexport PYTHONDONTWRITEBYTECODE
 
+# The rest is installed by uv (a pip in Rust, installed first): pip spent about 60 s of CPU resolving this
+# project's 70 packages, uv installs them all in about 15 s (the same versions; docs/benchmarks.md,
+# "Set-up"). --no-cache: nothing is left in ~/.cache (uv's cache of these wheels is 1.4 GB). Where uv
+# cannot be installed (an index without it), pip does the same install.
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --no-compile "$(TORCH_SPEC)"
-	$(PY) -m pip install -q --no-compile -e ".[dev]"
+	( $(PY) -m pip install -q --no-compile "uv>=0.5" && $(VENV)/bin/uv pip install -q --no-cache --python $(PY) -e ".[dev]" ) \
+	  || $(PY) -m pip install -q --no-compile -e ".[dev]"
 	touch $(STAMP)
 
 demo: $(STAMP)

@@ -274,9 +274,9 @@ def test_random_agent_in_the_action_box():
 
 @pytest.mark.slow
 def test_frontier_explores_env2():
-  # measured bound (docs/evaluation.md): both worlds pass 80 % of env2 within 700 steps; explored % never
-  # decreases, so this also bounds 3000 steps
-  res = evaluate_scene(FrontierAgent(), "env2", EvalOptions(runs=2, steps=700, seed=0, device="cpu"))
+  # measured bound (docs/evaluation.md): with these starts the two worlds pass 80 % of env2 at steps 275
+  # and 325 and are complete by 450; explored % never decreases, so this also bounds 3000 steps
+  res = evaluate_scene(FrontierAgent(), "env2", EvalOptions(runs=2, steps=450, seed=0, device="cpu"))
   assert not res.collided.any(), f"frontier agent collided: lengths {res.length}"
   assert (res.explored_pct >= 80.0).all(), f"explored {res.explored_pct}"
   assert (res.cells > 100).all()

@@ -7,9 +7,9 @@ from __future__ import annotations
 
 import json
 import os
+import shlex
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -43,11 +43,13 @@ def _end(proc: subprocess.Popen) -> None:
 
 
 @pytest.mark.slow
-def test_sim_and_explorer_close_the_loop_on_loopback(tmp_path):
+def test_sim_and_explorer_close_the_loop_on_loopback(tmp_path, warm_python):
+  # both commands run in the warm Python (tests/warm_python.py): the SIGTERM below reaches the explorer
+  # as it would reach `python -m aslam`
   domain = 100 + (os.getpid() + 37) % 100
   env = _env(domain)
   sim_out, exp_out = tmp_path / "sim.json", tmp_path / "explore.json"
-  py = [sys.executable, "-m", "aslam"]
+  py = [*shlex.split(warm_python), "-m", "aslam"]
   sim_cmd = [*py, "sim", "ros2", "--scene", "env2", "--spawn", *SPAWN, "--steps", str(STEPS), "--wait-for-cmd", "--domain-id", str(domain)]
   sim_cmd += ["--summary-out", str(sim_out)]
   exp_cmd = [*py, "ros2", "explore", "--policy", "env1_uncertainty", "--duration", "80", "--domain-id", str(domain), "--stats-out", str(exp_out)]

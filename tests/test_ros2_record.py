@@ -185,16 +185,16 @@ def test_an_existing_bag_refuses_the_evaluation_before_it_runs(tmp_path, capsys)
 
 
 @pytest.mark.slow
-def test_the_open_file_limit_in_a_shell_with_ulimit(tmp_path):
+def test_the_open_file_limit_in_a_shell_with_ulimit(tmp_path, warm_python):
   """Issue 25 item 6: with ``ulimit -n 256`` and ``--runs 300`` the recording hit EMFILE half-way (an
-  AttributeError followed, 251 bags without metadata.yaml). Now one line names the limit before anything runs."""
+  AttributeError followed, 251 bags without metadata.yaml). Now one line names the limit before anything runs.
+  `aslam eval` runs in the warm Python (tests/warm_python.py), which gives it the shell's open-file limit."""
   import subprocess
-  import sys
 
   root = Path(__file__).resolve().parent.parent
   env = {**os.environ, "PYTHONPATH": str(root) + os.pathsep + os.environ.get("PYTHONPATH", "")}
   cmd = (
-    f"ulimit -n 256 && exec {sys.executable} -m aslam eval --agent random --scenes env2 --runs 300 --steps 2 --device cpu "
+    f"ulimit -n 256 && exec {warm_python} -m aslam eval --agent random --scenes env2 --runs 300 --steps 2 --device cpu "
     f"--record {tmp_path / 'bags'} --out-root {tmp_path / 'out'}"
   )
   p = subprocess.run(["bash", "-c", cmd], capture_output=True, text=True, env=env, timeout=300)

@@ -260,14 +260,13 @@ main(["export", "--checkpoint", "env1_uncertainty", "--out-dir", sys.argv[2]])
 """
 
 
-def _export_until_staged(tmp_path: Path, out: Path):
+def _export_until_staged(tmp_path: Path, out: Path, py: list[str]):
   import subprocess
-  import sys
   import time
 
   flag = tmp_path / "staged.flag"
   flag.unlink(missing_ok=True)
-  proc = subprocess.Popen([sys.executable, "-c", _SLOW_EXPORT, str(flag), str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+  proc = subprocess.Popen([*py, "-c", _SLOW_EXPORT, str(flag), str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
   t0 = time.time()
   while not flag.exists():
     assert proc.poll() is None, proc.communicate()
@@ -278,9 +277,14 @@ def _export_until_staged(tmp_path: Path, out: Path):
 
 
 @pytest.mark.slow
-def test_sigterm_and_sigkill_during_export_leave_the_previous_export(tmp_path: Path):
+def test_sigterm_and_sigkill_during_export_leave_the_previous_export(tmp_path: Path, warm_python: str):
+  """The interrupted exports run in the warm Python (tests/warm_python.py): SIGTERM reaches the export
+  as it would reach `python -c`, and the client's SIGKILL is followed by a SIGKILL of the export."""
   import hashlib
+  import re
+  import shlex
   import signal
+  import time
 
   from aslam.rl.export import export
 
@@ -292,16 +296,23 @@ def test_sigterm_and_sigkill_during_export_leave_the_previous_export(tmp_path: P
   def same() -> bool:
     return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in out.iterdir()} == digest
 
-  proc = _export_until_staged(tmp_path, out)
+  py = shlex.split(warm_python)
+
+  proc = _export_until_staged(tmp_path, out, py)
   assert [p.name for p in out.iterdir() if p.name.startswith(".")], "nothing staged"
   proc.send_signal(signal.SIGTERM)
   _, err = proc.communicate(timeout=60)
   assert proc.returncode == 143, err.decode()
   assert same(), "SIGTERM changed the previous export or left staging files"
   # SIGKILL cannot clean up: the staging file stays, the next export removes it
-  proc = _export_until_staged(tmp_path, out)
+  proc = _export_until_staged(tmp_path, out, py)
+  writer = int(re.search(r"tmp(\d+)", Path((tmp_path / "staged.flag").read_text()).name).group(1))
   proc.kill()
   proc.wait(timeout=30)
+  deadline = time.monotonic() + 10  # the warm Python's command dies right after its client (its own SIGKILL)
+  while Path(f"/proc/{writer}").exists() and time.monotonic() < deadline:
+    time.sleep(0.05)
+  assert not Path(f"/proc/{writer}").exists(), "the SIGKILLed export is still running"
   assert [p for p in out.iterdir() if p.name.startswith(".policy")], "expected a stale temporary after SIGKILL"
   export("env1_uncertainty", out_dir=out, onnx=False)
   assert not [p for p in out.iterdir() if p.name.startswith(".")]

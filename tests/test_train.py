@@ -175,17 +175,18 @@ def test_resume_continues_iteration_optimizer_and_schedule(tmp_path: Path):
 
 
 @pytest.mark.slow
-def test_sigterm_stops_after_the_iteration_with_a_checkpoint(tmp_path: Path):
-  """A preempted machine's SIGTERM: the run ends with status 0 and a checkpoint of the last iteration."""
+def test_sigterm_stops_after_the_iteration_with_a_checkpoint(tmp_path: Path, warm_python: str):
+  """A preempted machine's SIGTERM: the run ends with status 0 and a checkpoint of the last iteration.
+  `aslam train` runs in the warm Python (tests/warm_python.py), which hands it the SIGTERM."""
   import os
+  import shlex
   import signal
   import subprocess
-  import sys
   import time
 
   root = tmp_path / "runs"
   cmd = [
-    sys.executable,
+    *shlex.split(warm_python),
     "-m",
     "aslam",
     "train",

@@ -53,3 +53,13 @@ def test_sigterm_reaches_the_command_and_a_killed_client_takes_it_along(client, 
   while Path(f"/proc/{child}").exists() and time.monotonic() < deadline:
     time.sleep(0.05)
   assert not Path(f"/proc/{child}").exists(), "the command outlived its killed client"
+
+
+def test_the_open_file_limit_is_the_clients(client):
+  import resource
+
+  code = "import resource; print(*resource.getrlimit(resource.RLIMIT_NOFILE))"
+  r = subprocess.run(
+    [*client, "-c", code], capture_output=True, text=True, timeout=30, preexec_fn=lambda: resource.setrlimit(resource.RLIMIT_NOFILE, (200, 300))
+  )
+  assert r.returncode == 0 and r.stdout.split() == ["200", "300"], r.stdout + r.stderr

@@ -1,4 +1,4 @@
-"""A Python that starts warm: for the tests of the GPU scripts, which run many short CLI commands.
+"""A Python that starts warm: for the tests that run CLI commands (the GPU scripts, the signal tests).
 
 Each `python -m aslam ...` pays about 8 s of CPU importing torch, Warp, MuJoCo-Warp and tensordict
 before it does anything; the tiny runs of ``tools/gpu/*.sh`` then take a second or two. This module
@@ -7,19 +7,23 @@ imports those once, in a server, and runs every command in a fork of it:
   python tests/warm_python.py serve SOCKET      # the server (the ``warm_python`` fixture starts it)
   python tests/warm_python.py run SOCKET ARGS   # what a script runs as `$PY ARGS`: `-m aslam ...`, `-c CODE` or `FILE ...`
 
-The client hands the server its argument list, working directory, environment and its stdin, stdout
-and stderr (as file descriptors over the Unix socket), forwards SIGTERM, SIGINT and SIGHUP to the
-command, and exits with the command's status (128 + the signal when a signal ended it). The command,
-a fork of the server, runs as `python ARGS` would: `sys.argv`, `sys.path[0]`, `__main__`, the
-working directory and the environment are the client's. A fork ends itself when its client goes
-away (a `timeout -k` that killed the client). Nothing here is part of the package: it only makes
-the script tests cheaper, and every command still runs the package's real entry points.
+The client hands the server its argument list, working directory, environment, open-file limit
+(`ulimit -n`) and its stdin, stdout and stderr (as file descriptors over the Unix socket), forwards
+SIGTERM, SIGINT and SIGHUP to the command, and exits with the command's status (128 + the signal
+when a signal ended it). The command, a fork of the server, runs as `python ARGS` would:
+`sys.argv`, `sys.path[0]`, `__main__`, the working directory, the environment and the open-file
+limit are the client's. A fork ends itself when its client goes away (a `timeout -k` or a SIGKILL
+that killed the client). Nothing here is part of the package: it only makes the CLI-heavy tests
+(the GPU scripts, the signal tests) cheaper, and every command still runs the package's real entry
+points; signals reach it as they would reach `python ARGS`, and a SIGKILLed client is followed by a
+SIGKILL of the command.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import resource
 import signal
 import socket
 import struct
@@ -60,6 +64,7 @@ def _command(conn: socket.socket, fds: list[int], req: dict) -> None:
     os.dup2(fd, target)
     os.close(fd)
   os.chdir(req["cwd"])
+  resource.setrlimit(resource.RLIMIT_NOFILE, tuple(req["nofile"]))  # the client's open-file limit (`ulimit -n`)
   os.environ.clear()
   os.environ.update(req["env"])
   for stream in (sys.stdout, sys.stderr):
@@ -157,7 +162,8 @@ def client(sock: Path) -> list[str]:
 def run(path: str, args: list[str]) -> int:
   sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
   sock.connect(path)
-  data = json.dumps({"argv": args, "cwd": os.getcwd(), "env": dict(os.environ)}).encode()
+  nofile = resource.getrlimit(resource.RLIMIT_NOFILE)
+  data = json.dumps({"argv": args, "cwd": os.getcwd(), "env": dict(os.environ), "nofile": nofile}).encode()
   socket.send_fds(sock, [struct.pack("!I", len(data)) + data], [0, 1, 2])
   pid = int(_recv(sock))
   got: list[int] = []

@@ -142,6 +142,7 @@ def test_episode_normalizer_of_u_new_restarts_at_its_first_valid_result():
 # --- the bridged env with toy backends (exact values) ------------------------------------------------
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("lag", [1, 0])
 def test_bridged_u_in_observation_and_reward_is_exact(sim, lag):
   env = BridgeEnv(_env_cfg(sim), BridgeConfig(t_bridge=10, lag=lag, shards=2), toy_external(ToySlamConfig(sd=(0.2, 0.2, 0.2))), sim=sim)
@@ -213,6 +214,7 @@ def _between(p: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
   return torch.stack([c * dx + s * dy, -s * dx + c * dy, dth], dim=-1)
 
 
+@pytest.mark.slow
 def test_protocol_conformance_with_toy_backend():
   """Ground truth plus noise of a known covariance through the bridge's external path: the reported
   covariance is Sigma, the error x_true = x_est * Exp(xi) has covariance Sigma (body frame, right

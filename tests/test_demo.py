@@ -76,6 +76,7 @@ def test_demo_starts_both_agents_from_the_same_pose(tmp_path, plotted, separate,
   assert ("one env each" in capsys.readouterr().out) == separate
 
 
+@pytest.mark.slow
 def test_demo_shows_a_map_policy_first_beside_the_frontier_and_the_paper_policy(tmp_path, plotted, make_checkpoint, monkeypatch, capsys):
   """With a map policy (here a random one with the frontier hint, as the shipped one), three agents from
   one start, side by side in one env; the map policy's actor is fed the env's 'map' crops and the
@@ -103,6 +104,7 @@ def test_demo_shows_a_map_policy_first_beside_the_frontier_and_the_paper_policy(
   assert "3 agents side by side in one env" in out and out.count("explored") == 3
 
 
+@pytest.mark.slow
 def test_demo_without_the_shipped_map_policy_falls_back_to_two_agents(tmp_path, plotted, capsys, monkeypatch):
   import aslam.demo as D
   import aslam.rl.runner as R
@@ -114,6 +116,7 @@ def test_demo_without_the_shipped_map_policy_falls_back_to_two_agents(tmp_path, 
   assert f"no map policy shipped ({D.MAP_POLICY})" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_demo_gif_of_a_held_out_layout(tmp_path, make_checkpoint):
   """--gif: the map policy beside the frontier explorer on procedural:test:1, one frame every
   --gif-every steps recorded during the rollout; nothing else is written."""
@@ -128,6 +131,7 @@ def test_demo_gif_of_a_held_out_layout(tmp_path, make_checkpoint):
   assert sorted(p.name for p in gif.parent.iterdir()) == ["demo.gif"] and not (tmp_path / "unused").exists()
 
 
+@pytest.mark.slow
 def test_gif_is_never_left_half_written(tmp_path, monkeypatch):
   """An error while the GIF is being written leaves the previous GIF as it was and no temporary."""
   from aslam.eval.animation import write_gif

@@ -61,6 +61,7 @@ def test_onnx_and_torchscript_match_torch_over_50_steps(tmp_path: Path, variant:
   assert float(np.abs(act).max()) > 0.3
 
 
+@pytest.mark.slow
 def test_onnx_applies_the_v_deadband(tmp_path: Path, make_checkpoint):
   """A policy trained with ActionConfig.v_deadband: the exported cmd zeroes the speeds below it as the
   training mapping does, and policy.json records it."""
@@ -95,6 +96,7 @@ def map_export(tmp_path_factory, make_checkpoint):
   return ck, export(ck, out_dir=root / "out")
 
 
+@pytest.mark.slow
 def test_map_policy_onnx_and_torchscript_match_the_map_model(map_export):
   """The exported map actor (inputs obs, map uint8, h_in) computes what MapRNNModel computes through
   rsl-rl's own recurrent inference, step after step."""

@@ -96,6 +96,7 @@ def test_packed_gru_gives_the_same_update(baseline):
   assert torch.allclose(_params(baseline), _params(runner), rtol=0, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_bf16_is_close_but_not_equal(baseline):
   """bfloat16 autocast changes the arithmetic (8-bit mantissa): parameters move by about the same
   step but are not equal to 1e-5 (why the variant is a precision one, off by default)."""

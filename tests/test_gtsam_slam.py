@@ -165,6 +165,7 @@ def test_isam2_marginal_equals_batch_marginals(runs):
     assert np.linalg.norm(inc - ref) <= 1e-8 * np.linalg.norm(ref)
 
 
+@pytest.mark.slow
 def test_keyframe_output_is_the_newest_marginal(lap):
   """At a keyframe step the returned covariance is iSAM2's marginal of that keyframe, and the
   pose its estimate; in between, the propagation equals batch Marginals of the graph plus
@@ -334,6 +335,7 @@ def test_worker_timeout_then_recovery(lap):
     np.testing.assert_allclose(p[0].numpy(), pr, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_worker_exception_is_reported():
   with GtsamSlam(1, cfg=GtsamSlamConfig(num_workers=1)) as slam:
     with pytest.raises(GtsamWorkerError, match="unknown op 'bogus'"):

@@ -179,6 +179,7 @@ def bank_sim():
   return BatchSim(cfg)
 
 
+@pytest.mark.slow
 def test_spawns_clear_of_each_worlds_walls(bank_sim):
   sim = bank_sim
   seen = set()
@@ -268,6 +269,7 @@ def test_env_auto_reset_draws_new_layouts_and_slam_grid_covers_them():
     assert torch.isclose(pool, env.sim.pose[w]).all(-1).any()
 
 
+@pytest.mark.slow
 def test_curriculum_widens_the_layout_window_easy_to_hard():
   from aslam.env import ActiveSlamEnv, EnvConfig
   from aslam.env.config import CurriculumConfig

@@ -556,6 +556,7 @@ def test_maze2mjcf_cli_errors_are_one_line(tmp_path):
     assert not (tmp_path / "o").exists()
 
 
+@pytest.mark.slow
 def test_a_layout_file_for_training_names_no_flag_that_train_lacks(tmp_path):
   """Issue 25 (low): the limit error for --env.sim.layouts.file named --limits.max-obstacles, which train does not have."""
   from aslam.sim.layouts import LayoutPoolConfig, bank_from_scene

@@ -50,6 +50,7 @@ def test_readme_snippet_is_short_and_runs():
   assert type(ns["agent"]).__name__ == "PolicyAgent"
 
 
+@pytest.mark.slow
 def test_every_readme_command_takes_help(capsys):
   names = sorted({_name(a) for a in _commands()})
   assert {"demo", "train", "eval", "bench", "validate"} <= set(names)

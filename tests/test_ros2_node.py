@@ -346,6 +346,7 @@ def _copy_export(exported: Path, dest: Path) -> Path:
   return dest / "policy.onnx"
 
 
+@pytest.mark.slow
 def test_onnx_policy_matches_the_checkpoint(policy, exported, tmp_path):
   """The exported ONNX model with its GRU state gives the torch path's commands, step by step."""
   written = {"onnx": str(_copy_export(exported, tmp_path))}

@@ -243,6 +243,7 @@ class _Interrupting:
     return self.inner.act(env)
 
 
+@pytest.mark.slow
 def test_an_interrupted_recording_leaves_no_bag_and_a_rerun_works(tmp_path):
   """Issue 25 (low): Ctrl-C during ``eval --record`` left bags without metadata.yaml and a re-run failed
   with 'exists already'. Every bag left behind is complete or removed."""

@@ -34,6 +34,7 @@ def _drive_into_the_north_wall(sim, steps: int) -> dict:
   return robot.summary()
 
 
+@pytest.mark.slow
 def test_cmd_vel_into_a_wall_keeps_the_simulator_running(env2_sim):
   """Issue 25: /cmd_vel at 0.4 m/s into env2's north wall made 12 contacts in a substep, more than the old
   8 slots, and the periodic overflow check killed the node. The robot now stays pressed against the

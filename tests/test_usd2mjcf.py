@@ -552,6 +552,7 @@ def _ray_circle(o: np.ndarray, u: np.ndarray, c: np.ndarray, r: float) -> float:
   return t if t > 0 else np.inf
 
 
+@pytest.mark.slow
 def test_lidar_distances_y_up_cm_rotated_instanced(tmp_path: Path) -> None:
   """A room authored Y-up in centimetres, yawed and shifted, with instanced walls, an L mesh and a
   column: MJWarp's lidar (BatchSim.true_dist) matches analytic ray casts within 1 cm."""

@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import os
+import shlex
 import subprocess
-import sys
 import textwrap
 
 import pytest
@@ -34,11 +34,14 @@ SCRIPT = textwrap.dedent(
 
 
 @pytest.mark.slow
-def test_two_cpu_ranks_agree_on_parameters(tmp_path):
+def test_two_cpu_ranks_agree_on_parameters(tmp_path, warm_python):
+  """torchrun and its two ranks run in the warm Python (tests/warm_python.py; `--no-python` starts each
+  rank as the warm client, with torchrun's RANK, WORLD_SIZE and rendezvous variables in its environment)."""
   script = tmp_path / "ddp.py"
   script.write_text(SCRIPT)
   env = {k: v for k, v in os.environ.items() if k not in ("RANK", "WORLD_SIZE", "LOCAL_RANK")}
-  cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", str(script), str(tmp_path)]
+  py = shlex.split(warm_python)
+  cmd = [*py, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "--no-python", *py, str(script), str(tmp_path)]
   proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=900)
   assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
   r0, r1 = (load_checkpoint(tmp_path / f"rank{r}.pt", require=()) for r in (0, 1))

@@ -58,9 +58,9 @@ def pytest_collection_modifyitems(session, config, items) -> None:
 
 @pytest.fixture(scope="session")
 def warm_python(tmp_path_factory) -> str:
-  """`PY` for the tests of tools/gpu/*.sh: runs `python ARGS` in a fork of a server that has imported
-  torch, Warp, MuJoCo-Warp and the package once (tests/warm_python.py), instead of ~8 s of imports
-  for each of the scripts' commands."""
+  """`PY` for the tests that run CLI commands (tools/gpu/*.sh, the SIGTERM/SIGKILL, ulimit, DDP and ROS 2
+  loop tests): runs `python ARGS` in a fork of a server that has imported torch, Warp, MuJoCo-Warp and
+  the package once (tests/warm_python.py), instead of ~8-12 s of imports for each command."""
   from pathlib import Path
 
   import warm_python as wpy

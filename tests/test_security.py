@@ -284,7 +284,8 @@ def test_sigterm_and_sigkill_during_export_leave_the_previous_export(tmp_path: P
   import re
   import shlex
   import signal
-  import time
+
+  import warm_python as wpy
 
   from aslam.rl.export import export
 
@@ -309,10 +310,7 @@ def test_sigterm_and_sigkill_during_export_leave_the_previous_export(tmp_path: P
   writer = int(re.search(r"tmp(\d+)", Path((tmp_path / "staged.flag").read_text()).name).group(1))
   proc.kill()
   proc.wait(timeout=30)
-  deadline = time.monotonic() + 10  # the warm Python's command dies right after its client (its own SIGKILL)
-  while Path(f"/proc/{writer}").exists() and time.monotonic() < deadline:
-    time.sleep(0.05)
-  assert not Path(f"/proc/{writer}").exists(), "the SIGKILLed export is still running"
+  assert wpy.ended(writer), "the SIGKILLed export is still running"
   assert [p for p in out.iterdir() if p.name.startswith(".policy")], "expected a stale temporary after SIGKILL"
   export("env1_uncertainty", out_dir=out, onnx=False)
   assert not [p for p in out.iterdir() if p.name.startswith(".")]

@@ -1,4 +1,4 @@
-"""tests/warm_python.py, the GPU-script tests' warm `PY`: a command in a fork behaves as `python ARGS`."""
+"""tests/warm_python.py, the CLI tests' warm `PY`: a command in a fork behaves as `python ARGS`."""
 
 from __future__ import annotations
 
@@ -6,7 +6,6 @@ import os
 import signal
 import subprocess
 import time
-from pathlib import Path
 
 import pytest
 import warm_python as wpy
@@ -49,10 +48,7 @@ def test_sigterm_reaches_the_command_and_a_killed_client_takes_it_along(client, 
   child = int(mark.read_text())
   p.kill()  # SIGKILL cannot be forwarded: the command notices its client is gone
   p.wait(timeout=10)
-  deadline = time.monotonic() + 10
-  while Path(f"/proc/{child}").exists() and time.monotonic() < deadline:
-    time.sleep(0.05)
-  assert not Path(f"/proc/{child}").exists(), "the command outlived its killed client"
+  assert wpy.ended(child), "the command outlived its killed client"
 
 
 def test_the_open_file_limit_is_the_clients(client):

@@ -159,6 +159,15 @@ def client(sock: Path) -> list[str]:
   return [sys.executable, str(Path(__file__).resolve()), "run", str(sock)]
 
 
+def ended(pid: int, timeout_s: float = 10.0) -> bool:
+  """Whether process ``pid`` is gone within ``timeout_s``: a command whose client was SIGKILLed ends
+  itself a moment after the client (its watcher thread), not at the same instant."""
+  deadline = time.monotonic() + timeout_s
+  while Path(f"/proc/{pid}").exists() and time.monotonic() < deadline:
+    time.sleep(0.05)
+  return not Path(f"/proc/{pid}").exists()
+
+
 def run(path: str, args: list[str]) -> int:
   sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
   sock.connect(path)

@@ -1,4 +1,5 @@
-"""Running Warp launch sequences from torch code (captured graphs on the caller's stream) and timing them."""
+"""Running Warp launch sequences from torch code (captured graphs on the caller's stream, or on the CPU
+Warp's recorded launch streams) and timing them."""
 
 from __future__ import annotations
 
@@ -77,7 +78,8 @@ def launch_stream(wp_device) -> wp.Stream:
 class GraphRunner:
   """Base of the batched stages (BatchSim, WarpSlam): runs a launch sequence as its captured CUDA
   graph on the caller's current torch stream (so torch ops before and after are ordered with
-  it, no extra synchronization), eagerly on that stream before capture, or plainly on the CPU.
+  it, no extra synchronization), eagerly on that stream before capture; on the CPU as its recorded
+  graph (``cpu_graphs``: captured at first use), or plainly.
 
   Subclasses set ``device``, ``wp_device``, ``torch_device`` and, for ``reset_masked``,
   ``_reset_mask_t`` (N,), ``_reset_pose_t`` (N, 3), ``_reset_graph`` and ``_reset_impl``.
@@ -86,12 +88,30 @@ class GraphRunner:
   device: str
   wp_device: wp.context.Device
   torch_device: torch.device
+  cpu_graphs: bool = False
+  """On the CPU: capture each launch sequence when it first runs (``_graph``), as Warp records it, and
+  replay that: Warp replays a CPU graph in C++, without Python's cost per launch (a sim step is
+  about 250 launches; docs/benchmarks.md, "CPU graphs"). Only for launch sequences of Warp work alone:
+  a torch op in one would run once, at the capture, and never again."""
+
+  def _graph(self, name: str, impl: Callable[[], None]):
+    """The graph in attribute ``name`` (``_step_graph``, ``_reset_graph``): on the CPU with
+    ``cpu_graphs`` captured now if it is not yet. A CPU capture records the launches without running
+    them, so the state is what the eager run would leave (tests/test_cpu_graphs.py)."""
+    g = getattr(self, name)
+    if g is None and self.cpu_graphs and not self.wp_device.is_cuda:
+      g = self._capture(impl)
+      setattr(self, name, g)
+    return g
 
   def _run(self, graph, impl: Callable[[], None]) -> None:
     enclosing = _ENCLOSING.get(self.wp_device.ordinal) if self.wp_device.is_cuda else None
     if enclosing is not None:  # recorded into an enclosing capture (aslam.env.graph)
       with wp.ScopedDevice(self.device), wp.ScopedStream(enclosing, sync_enter=False):
         impl()
+    elif graph is not None and not self.wp_device.is_cuda:
+      with wp.ScopedDevice(self.device):
+        wp.capture_launch(graph)
     elif graph is not None:
       wp.capture_launch(graph, stream=wp.stream_from_torch(torch.cuda.current_stream(self.torch_device)))
     elif self.wp_device.is_cuda:
@@ -102,7 +122,8 @@ class GraphRunner:
         impl()
 
   def _capture(self, impl: Callable[[], None]):
-    """A CUDA graph of ``impl`` (every module it launches must already be loaded)."""
+    """A graph of ``impl``: on CUDA every module it launches must already be loaded; on the CPU
+    the capture loads them."""
     with wp.ScopedDevice(self.device), wp.ScopedCapture(self.device) as cap:
       impl()
     return cap.graph
@@ -116,14 +137,14 @@ class GraphRunner:
     self._reset_mask_t.zero_()
     self._reset_mask_t[env_ids] = 1
     self._reset_pose_t[env_ids] = poses
-    self._run(self._reset_graph, self._reset_impl)
+    self._run(self._graph("_reset_graph", self._reset_impl), self._reset_impl)
 
   def reset_masked(self, mask: torch.Tensor, poses: torch.Tensor) -> None:
     """Resets the envs where ``mask`` (N,) is nonzero to ``poses`` (N, 3) (rows of the other envs
     are ignored). No host synchronization: for auto-reset inside a training loop."""
     self._reset_mask_t.copy_(torch.as_tensor(mask, device=self.torch_device).to(self._reset_mask_t.dtype))
     self._reset_pose_t.copy_(torch.as_tensor(poses, dtype=torch.float32, device=self.torch_device))
-    self._run(self._reset_graph, self._reset_impl)
+    self._run(self._graph("_reset_graph", self._reset_impl), self._reset_impl)
 
 
 def time_stage(fn, device: str, reps: int = 20, repeats: int = 5, warmup: int = 3, graph: bool = True) -> float:

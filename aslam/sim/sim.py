@@ -2,9 +2,9 @@
 
 ``step(v, w)`` advances one control step: the command kernel (wheel-speed limits, servo
 targets), ``substeps`` MJWarp steps each followed by the contact check, the state read-out
-(pose, odometry, IMU) and the lidar scan. On CUDA all of it is one captured graph,
-replayed on the caller's torch stream; every output is a torch view of a Warp array that
-is written in place (the data pointers never change).
+(pose, odometry, IMU) and the lidar scan. All of it is one captured graph: on CUDA replayed on
+the caller's torch stream, on the CPU Warp's recorded launch stream replayed in C++; every output is
+a torch view of a Warp array that is written in place (the data pointers never change).
 """
 
 from __future__ import annotations
@@ -101,7 +101,9 @@ class SimConfig:
   spawn_candidates: int = 4096
   """Collision-checked spawn poses drawn at start-up; resets pick among them."""
   capture_graph: bool = True
-  """On CUDA, capture step and reset as CUDA graphs."""
+  """Capture step and reset as graphs and replay them: CUDA graphs on a GPU; on the CPU Warp's
+  recorded launch streams, captured at first use and replayed in C++ (the same readings, bit for bit;
+  tests/test_cpu_graphs.py). False: every launch from Python."""
   layouts: LayoutPoolConfig = field(default_factory=LayoutPoolConfig)
   """The layout bank of a 'procedural' scene (ignored for other scenes)."""
   randomize: RandomizationConfig = field(default_factory=RandomizationConfig)
@@ -205,6 +207,7 @@ class BatchSim(GraphRunner):
     self._gen.manual_seed(cfg.seed)
     self.spawn_poses = torch.as_tensor(self.spawn_poses_np, dtype=torch.float32, device=self.torch_device)
     self._step_graph = self._reset_graph = None
+    self.cpu_graphs = cfg.capture_graph  # on the CPU: step and reset captured at first use (GraphRunner._graph)
     self._steps_since_check = 0
     self.overflow_events = 0
     """Checks that found an overflow (``check``)."""
@@ -403,7 +406,7 @@ class BatchSim(GraphRunner):
     else:
       self._cmd_t[:, 0].copy_(torch.as_tensor(v, dtype=torch.float32, device=self.torch_device).expand(self.num_envs))
       self._cmd_t[:, 1].copy_(torch.as_tensor(w, dtype=torch.float32, device=self.torch_device).expand(self.num_envs))
-    self._run(self._step_graph, self._step_impl)
+    self._run(self._graph("_step_graph", self._step_impl), self._step_impl)
     self._steps_since_check += 1
     if check and self._steps_since_check >= self.cfg.overflow_check_every:
       self.check()

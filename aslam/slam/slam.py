@@ -20,7 +20,7 @@ Sigma_spread the candidates' weighted spread. No factor when q < min_quality or 
 ``min_beams`` beams returned (a degenerate scan: counted in ``degenerate``).
 Map weight: 1 for the first scan of an episode, else w_min + (1 - w_min) q.
 
-Every array is allocated once; on CUDA the step is one captured graph.
+Every array is allocated once; the step is one captured graph (on the CPU, Warp's recorded launch stream).
 """
 
 from __future__ import annotations
@@ -133,6 +133,8 @@ class SlamConfig:
   """CUDA threads per block of the one-thread-per-env kernels (advance, candidate selection,
   Gauss-Newton, covariance); see ``aslam.warp_util.PER_ENV_BLOCK_DIM``. Ignored on the CPU."""
   capture_graph: bool = True
+  """Capture step and reset as graphs: CUDA graphs on a GPU, Warp's recorded launch streams on the CPU
+  (captured at first use; the same results, bit for bit). False: every launch from Python."""
 
   LEGACY: ClassVar[dict[str, Any]] = {"match_covariance": "spread", "map_var_scale": 0.0}
   """Values for fields that a stored configuration lacks (``aslam.rl.config.from_dict``): a checkpoint
@@ -527,6 +529,7 @@ class WarpSlam(GraphRunner):
     """(N,) int32: 1 where the last match left a featureless direction to odometry ('gradient')."""
     self._reset_mask_t, self._reset_pose_t = t(self._reset_mask), t(self._reset_pose)
     self._step_graph = self._reset_graph = None
+    self.cpu_graphs = cfg.capture_graph  # on the CPU: step and reset captured at first use (GraphRunner._graph)
     self.reset(torch.arange(n, device=self.torch_device), torch.zeros(n, 3, device=self.torch_device))
     if self.wp_device.is_cuda and cfg.capture_graph:
       self._capture_graphs()
@@ -752,7 +755,7 @@ class WarpSlam(GraphRunner):
     """One control step for every env; returns torch views (pose (N, 3), cov (N, 3, 3))."""
     self._ranges_t.copy_(torch.as_tensor(scans, device=self.torch_device))
     self._odom_t.copy_(torch.as_tensor(odometry, device=self.torch_device))
-    self._run(self._step_graph, self._step_impl)
+    self._run(self._graph("_step_graph", self._step_impl), self._step_impl)
     return self.pose, self.cov
 
   # --- factor export / import (gtsam validation, tests) ---------------------------------------

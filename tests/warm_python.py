@@ -32,7 +32,33 @@ import sys
 import time
 from pathlib import Path
 
-PRELOAD = ("torch", "warp", "mujoco_warp", "tensordict", "rsl_rl.runners", "aslam.cli", "aslam.env", "aslam.eval.run")
+PRELOAD = (
+  "torch",
+  "warp",
+  "mujoco_warp",
+  "tensordict",
+  "rsl_rl.runners",
+  "aslam.cli",
+  "aslam.env",
+  "aslam.eval.run",
+  "aslam.eval.figures",
+  "aslam.ros2.record",
+  "matplotlib.pyplot",
+)
+"""Imported once by the server. matplotlib.pyplot and the figure modules are about 2.5 s of each
+``aslam eval`` (its figures); pyplot picks no backend at import (aslam.eval.figures picks Agg)."""
+
+
+def _hash_warp_modules() -> None:
+  """Hashes every Warp module imported so far (MuJoCo-Warp's and aslam's), which Warp does at a
+  module's first launch in each process: the forks inherit the hashes. No module is compiled or loaded
+  here, and a command that defines its own kernels hashes those itself."""
+  try:
+    from warp._src.context import user_modules
+  except ImportError:  # another Warp: the commands hash as usual
+    return
+  for module in list(user_modules.values()):
+    module.get_module_hash()
 
 
 def _send(sock: socket.socket, data: bytes) -> None:
@@ -115,6 +141,7 @@ def serve(path: str) -> None:
   preload = os.environ.get("WARM_PYTHON_PRELOAD")  # a comma-separated list instead of PRELOAD ("": none)
   for name in PRELOAD if preload is None else [n for n in preload.split(",") if n]:
     importlib.import_module(name)
+  _hash_warp_modules()
   signal.signal(signal.SIGCHLD, signal.SIG_IGN)  # forks are reaped by the kernel
   srv = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
   srv.bind(path + ".tmp")

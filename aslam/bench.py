@@ -1,8 +1,9 @@
 """Benchmarks that print tables: ``aslam bench --what sim|slam|accuracy|learner|scaling|floor|frontier|all``;
 ``--compare OLD.json`` prints them beside an earlier run's (``aslam.perf.compare``).
 
-Every stage is timed as its own captured CUDA graph (or a plain launch sequence on the
-CPU): warm-up replays first, then ``repeats`` batches of ``reps`` replays, each batch timed
+Every stage is timed as its own captured graph (a CUDA graph; on the CPU Warp's recorded launch
+stream, as BatchSim and WarpSlam replay it, or with ``--no-cpu-graphs`` the plain launch sequence
+from Python, as the CPU figures before 2026-12-21): warm-up replays first, then ``repeats`` batches of ``reps`` replays, each batch timed
 with a device synchronization; the table shows the median per replay. Variants are timed in
 the same process, on the same card.
 """
@@ -70,18 +71,18 @@ def _sim_variants() -> dict[str, dict]:
   }
 
 
-def bench_sim(sizes, scene: str, device: str, variants: list[str], reps: int, repeats: int = 5) -> list[_Row]:
+def bench_sim(sizes, scene: str, device: str, variants: list[str], reps: int, repeats: int = 5, graph: bool = True) -> list[_Row]:
   from aslam.sim import SimConfig
 
   presets = _sim_variants()
   rows = []
   for n in sizes:
     for name in variants:
-      rows += _bench_sim_variant(replace(SimConfig(scene=scene, num_envs=n, device=device), **presets[name]), name, reps, repeats)
+      rows += _bench_sim_variant(replace(SimConfig(scene=scene, num_envs=n, device=device), **presets[name]), name, reps, repeats, graph)
   return rows
 
 
-def _bench_sim_variant(cfg, name: str, reps: int, repeats: int = 5) -> list[_Row]:
+def _bench_sim_variant(cfg, name: str, reps: int, repeats: int = 5, graph: bool = True) -> list[_Row]:
   """Physics, lidar and the whole sim step of one configuration (the sim is freed on return)."""
   from aslam.sim import BatchSim
 
@@ -89,7 +90,7 @@ def _bench_sim_variant(cfg, name: str, reps: int, repeats: int = 5) -> list[_Row
   n, device = cfg.num_envs, sim.device
   _drive(sim, 20)
   sim.check()
-  rows = [_Row(stage, n, name, time_stage(fn, device, reps, repeats)) for stage, fn in sim.timing_stages().items()]
+  rows = [_Row(stage, n, name, time_stage(fn, device, reps, repeats, graph=graph)) for stage, fn in sim.timing_stages().items()]
   sim.check()
   print(f"  done N={n} {name}: max contacts in a substep {sim.max_contacts_seen}", flush=True)
   return rows
@@ -113,7 +114,7 @@ SLAM_VARIANTS = {
 """Named SlamConfig overrides compared by ``bench --what slam``."""
 
 
-def bench_slam(sizes, scene: str, device: str, reps: int, variants=("anchor",), repeats: int = 5) -> list[_Row]:
+def bench_slam(sizes, scene: str, device: str, reps: int, variants=("anchor",), repeats: int = 5, graph: bool = True) -> list[_Row]:
   from aslam.sim import BatchSim, SimConfig
   from aslam.slam import SlamConfig, WarpSlam
 
@@ -127,7 +128,7 @@ def bench_slam(sizes, scene: str, device: str, reps: int, variants=("anchor",), 
         _drive(sim, 1)
         slam.step(sim.ranges, sim.odom)
       for name, fn in slam.timing_stages(sim.ranges, sim.odom).items():
-        rows.append(_Row(name, n, variant, time_stage(fn, device, reps, repeats)))
+        rows.append(_Row(name, n, variant, time_stage(fn, device, reps, repeats, graph=graph)))
       print(f"  done N={n} {variant}", flush=True)
       del sim, slam
   return rows
@@ -256,6 +257,7 @@ def bench(
   out: Path | None = None,
   compare: Path | None = None,
   load: Path | None = None,
+  cpu_graphs: bool = True,
 ) -> None:
   """Prints benchmark tables.
 
@@ -293,6 +295,8 @@ def bench(
     out: optional JSON file for the raw numbers (what --compare and --load read).
     compare: an earlier run's JSON: print this run's tables beside it (ratio old / new time).
     load: compare this JSON instead of running anything (with --compare).
+    cpu_graphs: on the CPU, time the sim and SLAM stages as captured graphs (what BatchSim and
+      WarpSlam replay); False: launched from Python (the CPU figures before 2026-12-21).
   """
   from aslam.perf.compare import compare_results, format_comparison, load_results
   from aslam.perf.learner import LEARNER_VARIANTS
@@ -337,7 +341,7 @@ def bench(
     sizes = ((1024, 4096, 8192, 16384, 32768) if what == "scaling" else (1024, 4096, 8192, 16384)) if cuda else (4, 16)
   name = wp.get_device(device).name
   print(f"device: {device} ({name}), warp {wp.__version__}, torch {torch.__version__}, date {time.strftime('%Y-%m-%d')}")
-  results: dict = {"device": name, "date": time.strftime("%Y-%m-%d")}
+  results: dict = {"device": name, "date": time.strftime("%Y-%m-%d"), "cpu_graphs": bool(cpu_graphs)}
 
   def save() -> None:  # also after each learner variant and scaling size: a time-out keeps what was measured
     if out is not None:
@@ -347,7 +351,7 @@ def bench(
       atomic_write_text(out, json.dumps(results, indent=1, default=float))
 
   if what in ("sim", "all"):
-    rows = bench_sim(sizes, scene, device, list(sim_variants), reps, repeats)
+    rows = bench_sim(sizes, scene, device, list(sim_variants), reps, repeats, graph=cpu_graphs or wp.get_device(device).is_cuda)
     _print_table(f"simulator ({scene}; per-world layout variants: procedural)", rows)
     base = "2 substeps, mesh lidar"
     for per in ("2 substeps, per-world layouts", "2 substeps, per-world layouts, grid lidar"):
@@ -358,7 +362,7 @@ def bench(
           print(f"{per} / single scene ({scene}) sim-step throughput at N={n}: {b[0].steps_per_s / a[0].steps_per_s:.1%} (target >= 70 %)")
     results["sim"] = [r.__dict__ for r in rows]
   if what in ("slam", "all"):
-    rows = bench_slam(sizes, scene, device, reps, variants=slam_variants, repeats=repeats)
+    rows = bench_slam(sizes, scene, device, reps, variants=slam_variants, repeats=repeats, graph=cpu_graphs or wp.get_device(device).is_cuda)
     _print_table(f"Warp SLAM ({scene})", rows)
     results["slam"] = [r.__dict__ for r in rows]
   if what in ("accuracy", "all"):

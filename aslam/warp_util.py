@@ -148,13 +148,13 @@ class GraphRunner:
 
 
 def time_stage(fn, device: str, reps: int = 20, repeats: int = 5, warmup: int = 3, graph: bool = True) -> float:
-  """Median milliseconds per call of ``fn`` (a launch sequence), as a graph on CUDA."""
-  dev = wp.get_device(device)
+  """Median milliseconds per call of ``fn`` (a launch sequence of Warp work alone), as a captured graph
+  (on CUDA a CUDA graph, on the CPU Warp's recorded launch stream) unless ``graph`` is False."""
   with wp.ScopedDevice(device):
     fn()
     wp.synchronize_device(device)
     g = None
-    if dev.is_cuda and graph:
+    if graph:
       with wp.ScopedCapture(device) as cap:
         fn()
       g = cap.graph

@@ -21,26 +21,38 @@ import warp as wp
 wp.config.log_level = wp.LOG_WARNING
 
 LONG_FIRST = (
-  "test_map_script.py",
   "test_generalization_script.py",
-  "test_bench.py",
+  "test_map_script.py",
   "test_paper_run.py",
+  "test_eval.py",
+  "test_validate.py",
+  "test_ros2_loop.py",
+  "test_layouts.py",
+  "test_bridge.py",
+  "test_train.py",
+  "test_usd2mjcf.py",
+  "test_maze.py",
+  "test_gtsam_slam.py",
+  "test_demo.py",
+  "test_ros2_record.py",
   "test_imitate.py",
   "test_slam.py",
-  "test_frontier_hint.py",
-  "test_consistency.py",
-  "test_bridge.py",
-  "test_layouts.py",
-  "test_sim.py",
-  "test_train.py",
-  "test_eval.py",
+  "test_procedural.py",
+  "test_security.py",
   "test_distributed.py",
+  "test_cpu_graphs.py",
+  "test_bench.py",
+  "test_sim.py",
 )
-"""Test files by decreasing run time (measured with --durations on 2 cores): run first, the short ones fill in after."""
+"""Test files by decreasing run time (warm, --durations on 2 cores, 2026-12-21 with CPU graphs): run first, the short
+ones fill in after."""
 
+TORCH_THREADS = 0
+"""torch's own thread count before the line below (what a command run by the warm Python gets)."""
 if os.environ.get("PYTEST_XDIST_WORKER"):
   import torch
 
+  TORCH_THREADS = torch.get_num_threads()
   torch.set_num_threads(1)  # two workers on two cores: one thread each, no oversubscription
 
 
@@ -66,6 +78,11 @@ def warm_python(tmp_path_factory) -> str:
   import warm_python as wpy
 
   sock = tmp_path_factory.mktemp("warm") / "py.sock"
+  if os.environ.get("PYTEST_XDIST_WORKER"):  # a fork of this worker, which has imported most of it (warm_python.fork)
+    pid = wpy.fork(sock, torch_threads=TORCH_THREADS)
+    yield " ".join(wpy.client(sock))
+    wpy.stop(pid)
+    return
   server = wpy.start(sock, {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])})
   yield " ".join(wpy.client(sock))
   server.terminate()

@@ -1,4 +1,6 @@
-"""tests/warm_python.py, the CLI tests' warm `PY`: a command in a fork behaves as `python ARGS`."""
+"""tests/warm_python.py, the CLI tests' warm `PY`: a command in a fork behaves as `python ARGS`, on a
+server started as its own process (``start``) and on one forked from the test process (``fork``, what
+the ``warm_python`` fixture runs in a pytest-xdist worker)."""
 
 from __future__ import annotations
 
@@ -11,13 +13,34 @@ import pytest
 import warm_python as wpy
 
 
-@pytest.fixture(scope="module")
-def client(tmp_path_factory):
+@pytest.fixture(scope="module", params=["started", "forked"])
+def client(request, tmp_path_factory):
   sock = tmp_path_factory.mktemp("wp") / "s.sock"
+  if request.param == "forked":
+    pid = wpy.fork(sock, preload="json", timeout_s=60)
+    yield wpy.client(sock)
+    wpy.stop(pid)
+    assert wpy.ended(pid)
+    return
   server = wpy.start(sock, {**os.environ, "WARM_PYTHON_PRELOAD": "json"}, timeout_s=60)
   yield wpy.client(sock)
   server.terminate()
   server.wait(timeout=10)
+
+
+def test_a_forked_server_holds_none_of_the_test_process_files(tmp_path):
+  """The fork closes what it inherited (a pytest-xdist worker's pipes to its controller among them):
+  a file the test process holds open is not open in the server."""
+  held = open(tmp_path / "held", "w")  # noqa: SIM115
+  sock = tmp_path / "s.sock"
+  pid = wpy.fork(sock, preload="", timeout_s=60)
+  try:
+    names = {os.readlink(f"/proc/{pid}/fd/{fd}") for fd in os.listdir(f"/proc/{pid}/fd")}
+    assert str(tmp_path / "held") not in names, names
+    assert os.readlink(f"/proc/self/fd/{held.fileno()}") == str(tmp_path / "held")  # the test process does hold it
+  finally:
+    wpy.stop(pid)
+    held.close()
 
 
 def test_argv_cwd_env_stdio_and_status_are_the_clients(client, tmp_path):

@@ -135,10 +135,12 @@ def _command(conn: socket.socket, fds: list[int], req: dict) -> None:
     os._exit(code)
 
 
-def serve(path: str) -> None:
+def serve(path: str, preload: str | None = None) -> None:
+  """Import, then serve on the socket ``path`` forever. ``preload``: a comma-separated list of modules
+  instead of PRELOAD ("": none; default: the WARM_PYTHON_PRELOAD variable, else PRELOAD)."""
   import importlib
 
-  preload = os.environ.get("WARM_PYTHON_PRELOAD")  # a comma-separated list instead of PRELOAD ("": none)
+  preload = os.environ.get("WARM_PYTHON_PRELOAD") if preload is None else preload
   for name in PRELOAD if preload is None else [n for n in preload.split(",") if n]:
     importlib.import_module(name)
   _hash_warp_modules()
@@ -179,6 +181,69 @@ def start(sock: Path, env: dict[str, str], timeout_s: float = 300.0) -> subproce
       raise RuntimeError(f"the warm Python server did not start in {timeout_s:.0f} s")
     time.sleep(0.05)
   return server
+
+
+def fork(sock: Path, preload: str | None = None, torch_threads: int | None = None, timeout_s: float = 300.0) -> int:
+  """Start a server on ``sock`` as a fork of this process and wait until it listens; returns its pid
+  (end it with ``stop``). For a pytest worker, which has imported most of PRELOAD to collect the tests:
+  the server then skips most of the ~15-20 s of imports a fresh one pays. The fork keeps nothing of the
+  worker but its imported modules: its open files are closed (stdio goes to /dev/null; each command gets
+  its client's), the objects that exist at the fork are never garbage-collected there (``gc.freeze``,
+  so no finalizer of the worker's runs in it), signals are back at their defaults, torch gets
+  ``torch_threads`` threads (the worker runs with one), and it dies with the worker
+  (``PR_SET_PDEATHSIG``)."""
+  import gc
+
+  sys.stdout.flush()
+  sys.stderr.flush()
+  pid = os.fork()
+  if pid == 0:
+    try:
+      import faulthandler
+
+      faulthandler.disable()  # pytest's writes to a descriptor of the worker's, closed below
+      gc.freeze()
+      _die_with_parent()
+      null = os.open(os.devnull, os.O_RDWR)
+      for fd in (0, 1, 2):
+        os.dup2(null, fd)
+      os.closerange(3, resource.getrlimit(resource.RLIMIT_NOFILE)[0])
+      sys.stdin, sys.stdout, sys.stderr = (open(0, closefd=False), open(1, "w", closefd=False), open(2, "w", closefd=False))  # noqa: SIM115
+      for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
+        signal.signal(sig, signal.SIG_DFL)
+      if torch_threads and "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(torch_threads)
+      serve(str(sock), preload)
+    finally:
+      os._exit(1)
+  deadline = time.monotonic() + timeout_s
+  while not sock.exists():
+    if os.waitpid(pid, os.WNOHANG)[0] == pid:
+      raise RuntimeError("the forked warm Python server exited before it listened")
+    if time.monotonic() > deadline:
+      stop(pid)
+      raise RuntimeError(f"the forked warm Python server did not start in {timeout_s:.0f} s")
+    time.sleep(0.05)
+  return pid
+
+
+def stop(pid: int) -> None:
+  """End a server started by ``fork`` (and reap it)."""
+  try:
+    os.kill(pid, signal.SIGTERM)
+    os.waitpid(pid, 0)
+  except (ProcessLookupError, ChildProcessError):
+    pass
+
+
+def _die_with_parent() -> None:
+  """SIGKILL this process when its parent exits (Linux; elsewhere nothing)."""
+  try:
+    import ctypes
+
+    ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+  except (OSError, AttributeError):
+    pass
 
 
 def client(sock: Path) -> list[str]:

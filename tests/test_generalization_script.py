@@ -14,7 +14,9 @@ REPO = Path(__file__).resolve().parent.parent
 
 @pytest.mark.slow
 def test_generalization_script_tiny(tmp_path, warm_python):
-  env = dict(os.environ, TINY="1", OUT=str(tmp_path / "out"), RUNS=str(tmp_path / "runs"), EVALS=str(tmp_path / "eval"))
+  # BUDGET 900: a cold Warp cache puts the compile (100-150 s) into the first iteration, and the run stops
+  # before an iteration that would end past its share's time limit (2 x the first > 200 s at the default 560)
+  env = dict(os.environ, TINY="1", BUDGET="900", OUT=str(tmp_path / "out"), RUNS=str(tmp_path / "runs"), EVALS=str(tmp_path / "eval"))
   env["PY"] = f"env PYTHONPATH={REPO} {warm_python}"
   env["SCENES_TINY"] = "procedural:test:2"
   r = subprocess.run(["bash", str(REPO / "tools/gpu/generalization.sh")], cwd=REPO, env=env, capture_output=True, text=True, timeout=600)

@@ -4,9 +4,10 @@ Each collision pass of MuJoCo-Warp 4.0.0 looks up its geom-pair counts with
 ``upper_trid_index``, a ``wp.func``, called from Python: about 70 calls a pass in
 ``collision_convex.convex_narrowphase`` and a dozen in ``collision_primitive``. A ``wp.func``
 called from Python resolves its overload on every call (signature binding, type matching),
-about 0.4 ms each, and then runs its Python body. On the CPU, where nothing is graph-captured,
+about 0.4 ms each, and then runs its Python body. On the CPU, where nothing was graph-captured,
 that was about 40 % of an env step (env2, N = 2: 65-72 -> 41 ms; docs/benchmarks.md,
-"MuJoCo-Warp's host-side pair lookup").
+"MuJoCo-Warp's host-side pair lookup"). Since the CPU graphs (``SimConfig.capture_graph``) it
+runs once per capture, and on every step of a sim built with ``capture_graph=False``.
 
 ``install()`` points those two modules' names at the same Python body, without the overload
 resolution: the arithmetic is the same, so every index, and every simulation, is unchanged

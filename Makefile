@@ -1,7 +1,7 @@
 # Set-up is two commands: `make demo` (the main job; CPU when there is no GPU) and `make test`.
-# Both create .venv on first use. torch is installed first and pinned to 2.13.0: on our
-# machines that wheel lies on local disk as a CPU build; a bare `torch` requirement could
-# pull a multi-GB CUDA build. Override with `make TORCH_SPEC='torch>=2.6' test`.
+# Both create .venv on first use. torch is pinned to 2.13.0 and chosen by pip: on our machines
+# that wheel lies on local disk as a CPU build; a bare `torch` requirement could pull a multi-GB
+# CUDA build. Override with `make TORCH_SPEC='torch>=2.6' test`.
 PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
@@ -15,15 +15,22 @@ STAMP := $(VENV)/.installed
 # PYTHONDONTWRITEBYTECODE, set in some containers, is not passed on to the commands below).
 unexport PYTHONDONTWRITEBYTECODE
 
-# The rest is installed by uv (a pip in Rust, installed first): pip spent about 60 s of CPU resolving this
-# project's 70 packages, uv installs them all in about 15 s (the same versions; docs/benchmarks.md,
-# "Set-up"). --no-cache: nothing is left in ~/.cache (uv's cache of these wheels is 1.4 GB). Where uv
-# cannot be installed (an index without it), pip does the same install.
+# The packages are installed by uv (a pip in Rust): pip spent about 60 s of CPU resolving this project's
+# 70 packages and 21 s unpacking torch alone; uv installs them all, torch included, in about 20 s (the same
+# versions; docs/benchmarks.md, "Set-up"). pip still chooses torch: `pip download` of $(TORCH_SPEC) takes
+# the wheel pip would install (here the local CPU build), and uv installs that file. The venv is made
+# without pip (ensurepip took ~10 s); pip installs uv into it and uv adds pip. --no-cache: nothing is left
+# in ~/.cache (uv's cache of these wheels is 1.4 GB). Where any of that fails (an index without uv, a pip
+# without --python), pip does the whole install in a venv of its own, as before.
 $(STAMP): pyproject.toml
-	$(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q --no-compile "$(TORCH_SPEC)"
-	( $(PY) -m pip install -q --no-compile "uv>=0.5" && $(VENV)/bin/uv pip install -q --no-cache --python $(PY) -e ".[dev]" ) \
-	  || $(PY) -m pip install -q --no-compile -e ".[dev]"
+	rm -rf $(VENV)/wheels
+	( $(PYTHON) -m venv --without-pip $(VENV) \
+	  && $(PYTHON) -m pip download -q --no-deps -d $(VENV)/wheels "$(TORCH_SPEC)" \
+	  && $(PYTHON) -m pip --python $(PY) install -q --no-compile "uv>=0.5" \
+	  && $(VENV)/bin/uv pip install -q --no-cache --python $(PY) $(VENV)/wheels/*.whl -e ".[dev]" pip ) \
+	  || ( $(PYTHON) -m venv --clear $(VENV) && $(PY) -m pip install -q --no-compile "$(TORCH_SPEC)" \
+	       && $(PY) -m pip install -q --no-compile -e ".[dev]" )
+	rm -rf $(VENV)/wheels
 	touch $(STAMP)
 
 demo: $(STAMP)

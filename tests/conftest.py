@@ -50,6 +50,15 @@ ones fill in after."""
 TORCH_THREADS = 0
 """torch's own thread count before the line below (what a command run by the warm Python gets)."""
 if os.environ.get("PYTEST_XDIST_WORKER"):
+  # On a fresh venv (packages installed without byte-compiling) the first import of a package writes
+  # its .pyc, about 25 s of CPU for what the tests import. Both workers collect the same modules: the
+  # second worker starts with the packages the first imports last, so that each writes about half the
+  # .pyc and then finds the other half written.
+  if os.environ["PYTEST_XDIST_WORKER"] != "gw0":
+    import matplotlib.pyplot  # noqa: F401
+    import mujoco_warp  # noqa: F401
+    import scipy.spatial  # noqa: F401
+    import trimesh  # noqa: F401
   import torch
 
   TORCH_THREADS = torch.get_num_threads()

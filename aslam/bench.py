@@ -351,7 +351,7 @@ def bench(
       atomic_write_text(out, json.dumps(results, indent=1, default=float))
 
   if what in ("sim", "all"):
-    rows = bench_sim(sizes, scene, device, list(sim_variants), reps, repeats, graph=cpu_graphs or wp.get_device(device).is_cuda)
+    rows = bench_sim(sizes, scene, device, list(sim_variants), reps, repeats, graph=cpu_graphs or cuda)
     _print_table(f"simulator ({scene}; per-world layout variants: procedural)", rows)
     base = "2 substeps, mesh lidar"
     for per in ("2 substeps, per-world layouts", "2 substeps, per-world layouts, grid lidar"):
@@ -362,7 +362,7 @@ def bench(
           print(f"{per} / single scene ({scene}) sim-step throughput at N={n}: {b[0].steps_per_s / a[0].steps_per_s:.1%} (target >= 70 %)")
     results["sim"] = [r.__dict__ for r in rows]
   if what in ("slam", "all"):
-    rows = bench_slam(sizes, scene, device, reps, variants=slam_variants, repeats=repeats, graph=cpu_graphs or wp.get_device(device).is_cuda)
+    rows = bench_slam(sizes, scene, device, reps, variants=slam_variants, repeats=repeats, graph=cpu_graphs or cuda)
     _print_table(f"Warp SLAM ({scene})", rows)
     results["slam"] = [r.__dict__ for r in rows]
   if what in ("accuracy", "all"):

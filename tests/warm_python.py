@@ -172,15 +172,22 @@ def serve(path: str, preload: str | None = None) -> None:
 def start(sock: Path, env: dict[str, str], timeout_s: float = 300.0) -> subprocess.Popen:
   """Start a server on ``sock`` and wait until it listens (its imports done)."""
   server = subprocess.Popen([sys.executable, str(Path(__file__).resolve()), "serve", str(sock)], env=env)
+  _wait_listening(sock, server.poll, server.kill, timeout_s, "the warm Python server")
+  return server
+
+
+def _wait_listening(sock: Path, status, kill, timeout_s: float, what: str) -> None:
+  """Wait until the server's socket appears; raise if ``status()`` (its exit status, None while it
+  runs) says it ended first, or ``kill()`` it after ``timeout_s``."""
   deadline = time.monotonic() + timeout_s
   while not sock.exists():
-    if server.poll() is not None:
-      raise RuntimeError(f"the warm Python server exited with status {server.returncode}")
+    code = status()
+    if code is not None:
+      raise RuntimeError(f"{what} exited with status {code}")
     if time.monotonic() > deadline:
-      server.kill()
-      raise RuntimeError(f"the warm Python server did not start in {timeout_s:.0f} s")
+      kill()
+      raise RuntimeError(f"{what} did not start in {timeout_s:.0f} s")
     time.sleep(0.05)
-  return server
 
 
 def fork(sock: Path, preload: str | None = None, torch_threads: int | None = None, timeout_s: float = 300.0) -> int:
@@ -216,15 +223,14 @@ def fork(sock: Path, preload: str | None = None, torch_threads: int | None = Non
       serve(str(sock), preload)
     finally:
       os._exit(1)
-  deadline = time.monotonic() + timeout_s
-  while not sock.exists():
-    if os.waitpid(pid, os.WNOHANG)[0] == pid:
-      raise RuntimeError("the forked warm Python server exited before it listened")
-    if time.monotonic() > deadline:
-      stop(pid)
-      raise RuntimeError(f"the forked warm Python server did not start in {timeout_s:.0f} s")
-    time.sleep(0.05)
+  _wait_listening(sock, lambda: _status(pid), lambda: stop(pid), timeout_s, "the forked warm Python server")
   return pid
+
+
+def _status(pid: int) -> int | None:
+  """The exit status of child ``pid`` if it has ended (reaping it), else None."""
+  done, status = os.waitpid(pid, os.WNOHANG)
+  return os.waitstatus_to_exitcode(status) if done == pid else None
 
 
 def stop(pid: int) -> None:

@@ -7,11 +7,14 @@ are fast. Simulators are built once per test module (``scope="module"`` fixtures
 ``make test`` runs the files in two pytest-xdist workers (``--dist loadfile``); Warp's kernel
 cache is safe to share (each process builds in a folder of its own and renames it into place).
 The longest files are handed out first (``LONG_FIRST``; xdist keeps that order: ``pytest_configure``),
-so that both workers finish together.
+so that both workers finish together. In a worker the cyclic GC leaves alone what lives when a test file
+starts (``_freeze_survivors``), and a worker whose session has ended exits without the interpreter's teardown
+(``_exit_without_teardown``).
 """
 
 from __future__ import annotations
 
+import gc
 import os
 
 import pytest
@@ -47,22 +50,97 @@ LONG_FIRST = (
 """Test files by decreasing run time (warm, --durations on 2 cores, 2026-12-21 with CPU graphs): run first, the short
 ones fill in after."""
 
+FAST_LONG_FIRST = (
+  "test_fast.py",
+  "test_usd2mjcf.py",
+  "test_sim.py",
+  "test_warm_python.py",
+  "test_security.py",
+  "test_export.py",
+  "test_bridge.py",
+  "test_eval.py",
+  "test_env.py",
+  "test_ros2_node.py",
+  "test_randomize.py",
+  "test_layouts.py",
+  "test_maze.py",
+  "test_procedural.py",
+  "test_warehouse.py",
+  "test_train.py",
+  "test_cpu_graphs.py",
+)
+"""The same for the fast tier (``-m "not slow"``, make test-fast), whose files take other times."""
+
 TORCH_THREADS = 0
 """torch's own thread count before the line below (what a command run by the warm Python gets)."""
 if os.environ.get("PYTEST_XDIST_WORKER"):
-  # On a fresh venv (packages installed without byte-compiling) the first import of a package writes
-  # its .pyc, about 25 s of CPU for what the tests import. Both workers collect the same modules: the
-  # second worker starts with the packages the first imports last, so that each writes about half the
-  # .pyc and then finds the other half written.
-  if os.environ["PYTEST_XDIST_WORKER"] != "gw0":
-    import matplotlib.pyplot  # noqa: F401
-    import mujoco_warp  # noqa: F401
-    import scipy.spatial  # noqa: F401
-    import trimesh  # noqa: F401
   import torch
 
   TORCH_THREADS = torch.get_num_threads()
   torch.set_num_threads(1)  # two workers on two cores: one thread each, no oversubscription
+
+
+_SESSION_DONE = False
+
+
+def pytest_sessionfinish(session, exitstatus) -> None:
+  global _SESSION_DONE
+  _SESSION_DONE = True
+
+
+def _exit_without_teardown() -> None:
+  """A worker's exit handler, registered when this file is imported: it runs after the handlers of everything
+  imported later (torch, Warp, multiprocessing, ...; atexit runs them in reverse), then, once the worker's session
+  has finished, leaves with os._exit, past the handlers of pytest's own start-up (logging's is called here).
+  Python's teardown of the interpreter (freeing torch's, Warp's and MuJoCo-Warp's modules one object at a time)
+  takes about 3.5 s of each worker and the controller waits for it; the results are already with the
+  controller, which decides the run's status. A worker whose session did not finish exits the normal way."""
+  if not _SESSION_DONE:
+    return
+  import logging
+  import sys
+
+  logging.shutdown()
+  for stream in (sys.stdout, sys.stderr):
+    try:
+      stream.flush()
+    except (OSError, ValueError):
+      pass
+  os._exit(0)
+
+
+if os.environ.get("PYTEST_XDIST_WORKER"):
+  import atexit
+
+  atexit.register(_exit_without_teardown)
+  # Collection imports torch, Warp, MuJoCo-Warp, ...: about 800,000 objects that live until the end. The cyclic
+  # GC would walk them all again on every full collection (0.3-0.5 s each, 3-5 s of a worker's run); it is off
+  # while collecting, and what lives when a test file starts is moved out of its reach (_freeze_survivors).
+  gc.disable()
+
+
+def pytest_collection_finish(session) -> None:
+  if os.environ.get("PYTEST_XDIST_WORKER"):
+    _freeze_survivors()
+    gc.enable()
+
+
+def _freeze_survivors() -> None:
+  """Collect, then freeze what survives (gc.freeze: kept, never walked again). Done when collection ends and
+  before each test file, after the previous file's module fixtures are gone, so that their garbage is freed."""
+  gc.collect()
+  gc.freeze()
+
+
+_LAST_FILE = None
+
+
+def pytest_runtest_setup(item) -> None:
+  global _LAST_FILE
+  if os.environ.get("PYTEST_XDIST_WORKER") and item.path != _LAST_FILE:
+    if _LAST_FILE is not None:
+      _freeze_survivors()
+    _LAST_FILE = item.path
 
 
 def pytest_configure(config) -> None:
@@ -73,7 +151,8 @@ def pytest_configure(config) -> None:
 
 
 def pytest_collection_modifyitems(session, config, items) -> None:
-  rank = {name: i for i, name in enumerate(LONG_FIRST)}
+  order = FAST_LONG_FIRST if "not slow" in (config.option.markexpr or "") else LONG_FIRST
+  rank = {name: i for i, name in enumerate(order)}
   items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: the others keep their order
 
 

@@ -96,6 +96,15 @@ def map_export(tmp_path_factory, make_checkpoint):
   return ck, export(ck, out_dir=root / "out")
 
 
+@pytest.fixture(scope="module")
+def map_slim_export(tmp_path_factory, make_checkpoint):
+  """A map checkpoint and its export without ONNX and TorchScript (policy.json and the slim checkpoint are the
+  same; the ONNX export is ~2.5 s)."""
+  root = tmp_path_factory.mktemp("map_slim_export")
+  ck = make_checkpoint(root / "model_1.pt", "map")
+  return ck, export(ck, out_dir=root / "out", onnx=False, torchscript=False)
+
+
 @pytest.mark.slow
 def test_map_policy_onnx_and_torchscript_match_the_map_model(map_export):
   """The exported map actor (inputs obs, map uint8, h_in) computes what MapRNNModel computes through
@@ -137,8 +146,8 @@ def test_map_policy_onnx_and_torchscript_match_the_map_model(map_export):
   assert float(np.abs(other - first).max()) > 1e-4
 
 
-def test_a_map_actor_is_refused_by_the_paper_exporter(map_export):
-  actor, cfg, _ = load_policy(map_export[0])
+def test_a_map_actor_is_refused_by_the_paper_exporter(map_slim_export):
+  actor, cfg, _ = load_policy(map_slim_export[0])
   with pytest.raises(ValueError, match="ExportedMapActor"):
     ExportedActor(actor, cfg.env.action)
 
@@ -166,8 +175,8 @@ def test_a_map_actor_is_refused_by_the_paper_exporter(map_export):
   ],
   ids=lambda x: x if isinstance(x, str) else "",
 )
-def test_untrusted_policy_json_map_fields_are_checked(map_export, tmp_path: Path, edit, match):
-  meta = json.loads(Path(map_export[1]["meta"]).read_text())
+def test_untrusted_policy_json_map_fields_are_checked(map_slim_export, tmp_path: Path, edit, match):
+  meta = json.loads(Path(map_slim_export[1]["meta"]).read_text())
   edit(meta)
   bad = tmp_path / "policy.json"
   bad.write_text(json.dumps(meta))  # NaN / Infinity as JSON writes them
@@ -193,6 +202,7 @@ def test_slim_policy_loads_like_the_checkpoint(tmp_path: Path, make_checkpoint):
   assert cfg.env.variant == "uncertainty"
 
 
+@pytest.mark.slow
 def test_an_old_shipped_checkpoint_exports_as_before(tmp_path: Path):
   """env1_uncertainty (trained before the map variant existed): inputs obs and h_in only, no map
   fields in policy.json, ONNX equal to the torch actor over a few steps."""

@@ -39,23 +39,25 @@ def _unit(module: str) -> str:
   return parts[1] if len(parts) > 1 else "__init__"
 
 
-def _type_checking_lines(tree: ast.AST) -> set[int]:
-  lines: set[int] = set()
-  for node in ast.walk(tree):
+def _statements(body: list[ast.AST]):
+  """Every statement in ``body`` and, at any depth, in the blocks under it (functions, classes, if/try/with/for/while,
+  except handlers, match cases), but not the body of an ``if TYPE_CHECKING:`` (its ``else:`` is kept). An import is a
+  statement, so the expressions (most of a module's nodes) need not be walked."""
+  for node in body:
     if isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test):
-      for sub in node.body:
-        lines.update(range(sub.lineno, (sub.end_lineno or sub.lineno) + 1))
-  return lines
+      yield from _statements(node.orelse)
+      continue
+    yield node
+    for field in ("body", "orelse", "finalbody", "handlers", "cases"):
+      block = getattr(node, field, None)
+      if isinstance(block, list):
+        yield from _statements(block)
 
 
 def imports_in(source: str, src: str):
   """(src, imported module, names, line) for every aslam import in ``source``, the code of unit ``src``:
   module-level, in functions and methods at any depth, in try/if blocks; not ``if TYPE_CHECKING:``."""
-  tree = ast.parse(source)
-  skip = _type_checking_lines(tree)
-  for node in ast.walk(tree):
-    if getattr(node, "lineno", None) in skip:
-      continue
+  for node in _statements(ast.parse(source).body):
     if isinstance(node, ast.ImportFrom) and node.module and node.level == 0 and node.module.split(".")[0] == "aslam":
       if node.module == "aslam":
         for a in node.names:

@@ -62,21 +62,31 @@ def test_test_set_is_fixed():
 
 
 def _raster(layout, res=0.05):
+  """Occupancy of the cell centres (ny, nx): inside a (convex, CCW) obstacle polygon or circle. Each shape is
+  tested on the cells of its bounding box only."""
   w, h = layout.arena
   nx, ny = int(math.ceil(w / res)), int(math.ceil(h / res))
   xc = (np.arange(nx) + 0.5) * res
   yc = (np.arange(ny) + 0.5) * res
-  X, Y = np.meshgrid(xc, yc)
   occ = np.zeros((ny, nx), dtype=bool)
-  pts = np.stack([X.ravel(), Y.ravel()], 1)
+
+  def box(lo_x, hi_x, lo_y, hi_y):  # index ranges of the cell centres within [lo, hi] (with a cell of margin)
+    i0, i1 = np.searchsorted(xc, lo_x - res), np.searchsorted(xc, hi_x + res, side="right")
+    j0, j1 = np.searchsorted(yc, lo_y - res), np.searchsorted(yc, hi_y + res, side="right")
+    X, Y = np.meshgrid(xc[i0:i1], yc[j0:j1])
+    return (slice(j0, j1), slice(i0, i1)), X, Y
+
   for poly in obstacle_polys(layout) + rough_bumps(layout):
-    inside = np.ones(len(pts), dtype=bool)
-    for i in range(len(poly)):  # convex, CCW
+    poly = np.asarray(poly)
+    cells, X, Y = box(poly[:, 0].min(), poly[:, 0].max(), poly[:, 1].min(), poly[:, 1].max())
+    inside = np.ones(X.shape, dtype=bool)
+    for i in range(len(poly)):
       a, b = poly[i], poly[(i + 1) % len(poly)]
-      inside &= (b[0] - a[0]) * (pts[:, 1] - a[1]) - (b[1] - a[1]) * (pts[:, 0] - a[0]) >= -1e-9
-    occ |= inside.reshape(ny, nx)
+      inside &= (b[0] - a[0]) * (Y - a[1]) - (b[1] - a[1]) * (X - a[0]) >= -1e-9
+    occ[cells] |= inside
   for x, y, r in layout.circles:
-    occ |= (X - x) ** 2 + (Y - y) ** 2 <= r * r
+    cells, X, Y = box(x - r, x + r, y - r, y + r)
+    occ[cells] |= (X - x) ** 2 + (Y - y) ** 2 <= r * r
   return occ
 
 

@@ -77,7 +77,9 @@ def test_map_policy_gets_the_envs_crops_of_the_nodes_own_slam(request, map_check
   pol = load_explorer(map_checkpoint if kind == "torch" else request.getfixturevalue("map_export"))
   assert pol.map_obs == map_cfg == MapObsConfig() and pol.map_shape == (8, 32, 32) and pol.use_uncertainty
   tr = MemoryTransport()
-  node = ExploreNode(ExploreConfig(transport="memory", stop_distance=0.0, scan_timeout=60.0, odom_timeout=60.0), pol, tr, log=lambda s: None)
+  node = ExploreNode(
+    ExploreConfig(transport="memory", stop_twist_interval=0.0, stop_distance=0.0, scan_timeout=60.0, odom_timeout=60.0), pol, tr, log=lambda s: None
+  )
   node.start()
   cmds: list[tuple[float, float]] = []
   tr.subscribe("/cmd_vel", M.Twist, RELIABLE_QOS, lambda m: cmds.append((m.linear.x, m.angular.z)))
@@ -150,7 +152,9 @@ def test_a_hint_policy_plans_on_the_nodes_own_slam(make_checkpoint, tmp_path):
   pol = load_explorer(make_checkpoint(tmp_path / "model_1.pt", "map_hint"))
   assert pol.map_obs.frontier_hint and pol.obs_dim == 130 + HINT_DIM
   tr = MemoryTransport()
-  node = ExploreNode(ExploreConfig(transport="memory", stop_distance=0.0, scan_timeout=60.0, odom_timeout=60.0), pol, tr, log=lambda s: None)
+  node = ExploreNode(
+    ExploreConfig(transport="memory", stop_twist_interval=0.0, stop_distance=0.0, scan_timeout=60.0, odom_timeout=60.0), pol, tr, log=lambda s: None
+  )
   node.start()
   scan, odom = tr.publisher("/scan", M.LaserScan, SENSOR_QOS), tr.publisher("/odom", M.Odometry, SENSOR_QOS)
   seen = []

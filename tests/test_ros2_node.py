@@ -176,7 +176,7 @@ def _open_scan() -> M.LaserScan:
 
 def test_malformed_messages_are_dropped_and_counted(policy):
   tr = MemoryTransport()
-  node = ExploreNode(ExploreConfig(transport="memory"), policy, tr, log=lambda s: None)
+  node = ExploreNode(ExploreConfig(transport="memory", stop_twist_interval=0.0), policy, tr, log=lambda s: None)
   node.start()
   try:
     cmds = []
@@ -210,13 +210,17 @@ def test_malformed_messages_are_dropped_and_counted(policy):
     assert cmds[-1][0] > 0.0, "the policy drives forward in open space"
     assert st["pose"] is not None and all(math.isfinite(v) for v in st["pose"])
   finally:
+    sent = len(cmds)
     node.shutdown()
-  assert cmds[-1] == (0.0, 0.0), "shutdown stops the robot"
+  # stop_twists (3) zero Twists; the watchdog thread may add one of its own meanwhile
+  assert len(cmds) - sent >= 3 and set(cmds[sent:]) == {(0.0, 0.0)}, f"shutdown stops the robot: {cmds[sent:]}"
 
 
 def test_safety_stop_and_speed_limits(policy):
   tr = MemoryTransport()
-  node = ExploreNode(ExploreConfig(transport="memory", max_linear=0.05, max_angular=0.3, stop_distance=0.25), policy, tr, log=lambda s: None)
+  node = ExploreNode(
+    ExploreConfig(transport="memory", stop_twist_interval=0.0, max_linear=0.05, max_angular=0.3, stop_distance=0.25), policy, tr, log=lambda s: None
+  )
   node.start()
   try:
     cmds = []
@@ -238,7 +242,7 @@ def test_safety_stop_and_speed_limits(policy):
 
 def test_odometry_is_taken_at_the_scan_stamp(policy):
   tr = MemoryTransport()
-  node = ExploreNode(ExploreConfig(transport="memory"), policy, tr, log=lambda s: None)
+  node = ExploreNode(ExploreConfig(transport="memory", stop_twist_interval=0.0), policy, tr, log=lambda s: None)
   node.start()
   try:
     scan, odom = tr.publisher("/scan", M.LaserScan, SENSOR_QOS), tr.publisher("/odom", M.Odometry, SENSOR_QOS)
@@ -259,7 +263,7 @@ def test_odometry_is_taken_at_the_scan_stamp(policy):
 
 def test_stale_odometry_stops_the_robot(policy):
   tr = MemoryTransport()
-  node = ExploreNode(ExploreConfig(transport="memory", odom_timeout=0.15), policy, tr, log=lambda s: None)
+  node = ExploreNode(ExploreConfig(transport="memory", stop_twist_interval=0.0, odom_timeout=0.15), policy, tr, log=lambda s: None)
   node.start()
   try:
     cmds = []
@@ -370,7 +374,7 @@ def test_odometry_from_tf(policy):
   from aslam.ros2.transport import TF_QOS
 
   tr = MemoryTransport()
-  node = ExploreNode(ExploreConfig(transport="memory", odom_source="tf"), policy, tr, log=lambda s: None)
+  node = ExploreNode(ExploreConfig(transport="memory", stop_twist_interval=0.0, odom_source="tf"), policy, tr, log=lambda s: None)
   node.start()
   try:
     scan, tf = tr.publisher("/scan", M.LaserScan, SENSOR_QOS), tr.publisher("/tf", M.TFMessage, TF_QOS)
@@ -471,9 +475,9 @@ def test_a_policy_outside_the_nodes_speed_limits_is_refused(v_max):
   from aslam.safety import UserError
 
   with pytest.raises(UserError, match=r"hostile/policy\.onnx.*v_max"):
-    ExploreNode(ExploreConfig(transport="memory"), _fake_policy(v_max), MemoryTransport(), log=lambda s: None)
+    ExploreNode(ExploreConfig(transport="memory", stop_twist_interval=0.0), _fake_policy(v_max), MemoryTransport(), log=lambda s: None)
   with pytest.raises(UserError, match="w_max"):
-    ExploreNode(ExploreConfig(transport="memory"), _fake_policy(0.4, w_max=math.inf), MemoryTransport(), log=lambda s: None)
+    ExploreNode(ExploreConfig(transport="memory", stop_twist_interval=0.0), _fake_policy(0.4, w_max=math.inf), MemoryTransport(), log=lambda s: None)
 
 
 def _drive_once(cfg: ExploreConfig, pol, log=lambda s: None) -> tuple[float, float]:
@@ -496,7 +500,7 @@ def test_commands_are_clamped_to_the_nodes_own_limits():
   (a TurtleBot3 Burger) clamps a 0.4 m/s policy to 0.22 and says so; a faster policy (0.5) needs the limit raised."""
   from aslam.safety import UserError
 
-  free = ExploreConfig(transport="memory", stop_distance=0.0)
+  free = ExploreConfig(transport="memory", stop_twist_interval=0.0, stop_distance=0.0)
   assert _drive_once(free, _fake_policy(0.4)) == pytest.approx((0.4, 1.0))
   assert _drive_once(free, _fake_policy(0.3, 0.5)) == pytest.approx((0.3, 0.5))
   said = []
@@ -510,13 +514,20 @@ def test_commands_are_clamped_to_the_nodes_own_limits():
       ExploreConfig(max_linear=bad)
   with pytest.raises(ValueError, match="rate"):
     ExploreConfig(rate=1e-300)
+  for kw, name in (
+    ({"stop_twists": 0}, "stop_twists"),
+    ({"stop_twist_interval": -0.1}, "stop_twist_interval"),
+    ({"stop_twist_interval": math.nan}, "stop_twist_interval"),
+  ):
+    with pytest.raises(ValueError, match=name):
+      ExploreConfig(**kw)
 
 
 def test_a_bad_stamp_is_dropped_and_the_node_goes_on(policy):
   """Issue 25 item 4: one LaserScan with header.stamp.sec = -5 stopped the explorer (exit status 2). It is
   dropped and counted like any malformed message (odometry and TF too), and the next valid scan drives."""
   tr = MemoryTransport()
-  node = ExploreNode(ExploreConfig(transport="memory"), policy, tr, log=lambda s: None)
+  node = ExploreNode(ExploreConfig(transport="memory", stop_twist_interval=0.0), policy, tr, log=lambda s: None)
   node.start()
   try:
     cmds = []
@@ -547,7 +558,7 @@ def test_an_oversized_scan_is_dropped_before_it_is_processed(policy):
   """Issue 25 (low): a 300 k beam LaserScan was resampled (memory doubled, the loop stalled). Scans beyond
   max_scan_beams (8192) are dropped and counted without an array being made of them."""
   tr = MemoryTransport()
-  node = ExploreNode(ExploreConfig(transport="memory"), policy, tr, log=lambda s: None)
+  node = ExploreNode(ExploreConfig(transport="memory", stop_twist_interval=0.0), policy, tr, log=lambda s: None)
   node.start()
   try:
     n = 300_000
@@ -619,7 +630,7 @@ def test_absurd_policy_json_values_are_refused_naming_the_file(exported, tmp_pat
   meta = _meta_edit(json.loads(onnx.with_name("policy.json").read_text()), keys, value)
   onnx.with_name("policy.json").write_text(json.dumps(meta))
   with pytest.raises(UserError, match=needle) as e:
-    ExploreNode(ExploreConfig(transport="memory"), load_explorer(onnx), MemoryTransport(), log=lambda s: None)
+    ExploreNode(ExploreConfig(transport="memory", stop_twist_interval=0.0), load_explorer(onnx), MemoryTransport(), log=lambda s: None)
   assert "policy" in str(e.value)
 
 

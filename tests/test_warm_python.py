@@ -13,7 +13,7 @@ import pytest
 import warm_python as wpy
 
 
-@pytest.fixture(scope="module", params=["started", "forked"])
+@pytest.fixture(scope="module", params=[pytest.param("started", marks=pytest.mark.slow), "forked"])  # make test-fast: the fork
 def client(request, tmp_path_factory):
   sock = tmp_path_factory.mktemp("wp") / "s.sock"
   if request.param == "forked":

@@ -134,6 +134,10 @@ class ExploreConfig:
   'any': every interface (Cyclone's defaults or CYCLONEDDS_URI). docs/ros2.md#what-dds-exposes."""
   domain_id: int | None = None
   """DDS domain; None: $ROS_DOMAIN_ID or 0."""
+  stop_twists: int = 3
+  """Zero Twists the node sends when it ends (more than one, so that a lossy link delivers at least one)."""
+  stop_twist_interval: float = 0.05
+  """Seconds between those zero Twists."""
 
   def __post_init__(self) -> None:
     if not (math.isfinite(self.rate) and 0.1 <= self.rate <= 1000.0):
@@ -159,6 +163,10 @@ class ExploreConfig:
       raise ValueError(f"grid_size must be (rows, cols) of 8 to {MAX_GRID_CELLS} cells each, got {self.grid_size}")
     if self.map_every < 1:
       raise ValueError(f"map_every must be >= 1, got {self.map_every}")
+    if not 1 <= self.stop_twists <= 100:
+      raise ValueError(f"stop_twists must be in [1, 100], got {self.stop_twists}")
+    if not (math.isfinite(self.stop_twist_interval) and 0.0 <= self.stop_twist_interval <= 1.0):
+      raise ValueError(f"stop_twist_interval must be in [0, 1] s, got {self.stop_twist_interval}")
     if self.odom_source not in ("topic", "tf"):
       raise ValueError(f"odom_source must be 'topic' or 'tf', got {self.odom_source!r}")
     for name in ("scan_topic", "odom_topic", "tf_topic", "cmd_vel_topic", "pose_topic", "map_topic"):
@@ -510,14 +518,14 @@ class ExploreNode:
     self._stop.set()
 
   def shutdown(self) -> None:
-    """Zero Twists (three, 50 ms apart), then the watchdog ends."""
+    """Zero Twists (``stop_twists``, ``stop_twist_interval`` apart), then the watchdog ends."""
     self._stop.set()
-    for _ in range(3):
+    for _ in range(self.cfg.stop_twists):
       try:
         self.publish_cmd(0.0, 0.0)
       except Exception:
         break
-      time.sleep(0.05)
+      time.sleep(self.cfg.stop_twist_interval)  # the last one too: time to go out before the transport closes
     if self._watchdog is not None:
       self._watchdog.join(timeout=1.0)
 

@@ -157,6 +157,8 @@ class BatchSim(GraphRunner):
       v = getattr(cfg, name)
       if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
         raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+    if is_procedural(cfg.scene) and cfg.lidar.backend == "mjwarp" and cfg.lidar.mjwarp_bvh:  # before any work
+      raise ValueError("per-world layouts: the mjwarp lidar backend needs mjwarp_bvh=False (its BVH holds one scene)")
     wp.init()
     self.cfg = cfg
     self.device = cfg.device or default_device()
@@ -196,8 +198,6 @@ class BatchSim(GraphRunner):
       scene = None  # the lidar casts against the static scene of mjm
       if self.layouts is not None and cfg.lidar.backend == "mesh":
         scene = self.layouts.lidar_scene(self.robot.lidar_pos[2])
-      elif self.layouts is not None and cfg.lidar.mjwarp_bvh:
-        raise ValueError("per-world layouts: the mjwarp lidar backend needs mjwarp_bvh=False (its BVH holds one scene)")
       r = self.robot
       self.lidar = Lidar(cfg.lidar, self.mjm, n, r.qpos_adr, r.lidar_pos, r.body_id, self.device, seed=cfg.seed, m=self.m, d=self.d, scene=scene)
       self.randomizer = Randomizer(cfg.randomize, cfg, self.lidar, n, self.device, cfg.seed) if cfg.randomize.enabled else None

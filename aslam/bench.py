@@ -342,6 +342,7 @@ def bench(
   name = wp.get_device(device).name
   print(f"device: {device} ({name}), warp {wp.__version__}, torch {torch.__version__}, date {time.strftime('%Y-%m-%d')}")
   results: dict = {"device": name, "date": time.strftime("%Y-%m-%d"), "cpu_graphs": bool(cpu_graphs)}
+  graph = bool(cpu_graphs) or cuda  # CUDA stages are always timed as graphs
 
   def save() -> None:  # also after each learner variant and scaling size: a time-out keeps what was measured
     if out is not None:
@@ -351,7 +352,7 @@ def bench(
       atomic_write_text(out, json.dumps(results, indent=1, default=float))
 
   if what in ("sim", "all"):
-    rows = bench_sim(sizes, scene, device, list(sim_variants), reps, repeats, graph=cpu_graphs or cuda)
+    rows = bench_sim(sizes, scene, device, list(sim_variants), reps, repeats, graph=graph)
     _print_table(f"simulator ({scene}; per-world layout variants: procedural)", rows)
     base = "2 substeps, mesh lidar"
     for per in ("2 substeps, per-world layouts", "2 substeps, per-world layouts, grid lidar"):
@@ -362,7 +363,7 @@ def bench(
           print(f"{per} / single scene ({scene}) sim-step throughput at N={n}: {b[0].steps_per_s / a[0].steps_per_s:.1%} (target >= 70 %)")
     results["sim"] = [r.__dict__ for r in rows]
   if what in ("slam", "all"):
-    rows = bench_slam(sizes, scene, device, reps, variants=slam_variants, repeats=repeats, graph=cpu_graphs or cuda)
+    rows = bench_slam(sizes, scene, device, reps, variants=slam_variants, repeats=repeats, graph=graph)
     _print_table(f"Warp SLAM ({scene})", rows)
     results["slam"] = [r.__dict__ for r in rows]
   if what in ("accuracy", "all"):

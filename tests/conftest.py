@@ -71,9 +71,12 @@ FAST_LONG_FIRST = (
 )
 """The same for the fast tier (``-m "not slow"``, make test-fast), whose files take other times."""
 
+IN_WORKER = bool(os.environ.get("PYTEST_XDIST_WORKER"))
+"""This process is a pytest-xdist worker (make test, make test-fast): the hooks below act there only."""
+
 TORCH_THREADS = 0
 """torch's own thread count before the line below (what a command run by the warm Python gets)."""
-if os.environ.get("PYTEST_XDIST_WORKER"):
+if IN_WORKER:
   import torch
 
   TORCH_THREADS = torch.get_num_threads()
@@ -109,7 +112,7 @@ def _exit_without_teardown() -> None:
   os._exit(0)
 
 
-if os.environ.get("PYTEST_XDIST_WORKER"):
+if IN_WORKER:
   import atexit
 
   atexit.register(_exit_without_teardown)
@@ -120,7 +123,7 @@ if os.environ.get("PYTEST_XDIST_WORKER"):
 
 
 def pytest_collection_finish(session) -> None:
-  if os.environ.get("PYTEST_XDIST_WORKER"):
+  if IN_WORKER:
     _freeze_survivors()
     gc.enable()
 
@@ -137,7 +140,7 @@ _LAST_FILE = None
 
 def pytest_runtest_setup(item) -> None:
   global _LAST_FILE
-  if os.environ.get("PYTEST_XDIST_WORKER") and item.path != _LAST_FILE:
+  if IN_WORKER and item.path != _LAST_FILE:
     if _LAST_FILE is not None:
       _freeze_survivors()
     _LAST_FILE = item.path
@@ -166,7 +169,7 @@ def warm_python(tmp_path_factory) -> str:
   import warm_python as wpy
 
   sock = tmp_path_factory.mktemp("warm") / "py.sock"
-  if os.environ.get("PYTEST_XDIST_WORKER"):  # a fork of this worker, which has imported most of it (warm_python.fork)
+  if IN_WORKER:  # a fork of this worker, which has imported most of it (warm_python.fork)
     pid = wpy.fork(sock, torch_threads=TORCH_THREADS)
     yield " ".join(wpy.client(sock))
     wpy.stop(pid)

@@ -168,6 +168,11 @@ def policy():
   return load_explorer("env1_uncertainty")
 
 
+def _memory_cfg(**kw) -> ExploreConfig:
+  """A node on the in-memory transport, whose shutdown twists need no spacing (``stop_twist_interval`` 0)."""
+  return ExploreConfig(transport="memory", stop_twist_interval=0.0, **kw)
+
+
 def _open_scan() -> M.LaserScan:
   r = np.full(128, LID.max_range, np.float32)
   r[20:40] = 2.5
@@ -176,7 +181,7 @@ def _open_scan() -> M.LaserScan:
 
 def test_malformed_messages_are_dropped_and_counted(policy):
   tr = MemoryTransport()
-  node = ExploreNode(ExploreConfig(transport="memory", stop_twist_interval=0.0), policy, tr, log=lambda s: None)
+  node = ExploreNode(_memory_cfg(), policy, tr, log=lambda s: None)
   node.start()
   try:
     cmds = []
@@ -218,9 +223,7 @@ def test_malformed_messages_are_dropped_and_counted(policy):
 
 def test_safety_stop_and_speed_limits(policy):
   tr = MemoryTransport()
-  node = ExploreNode(
-    ExploreConfig(transport="memory", stop_twist_interval=0.0, max_linear=0.05, max_angular=0.3, stop_distance=0.25), policy, tr, log=lambda s: None
-  )
+  node = ExploreNode(_memory_cfg(max_linear=0.05, max_angular=0.3, stop_distance=0.25), policy, tr, log=lambda s: None)
   node.start()
   try:
     cmds = []
@@ -242,7 +245,7 @@ def test_safety_stop_and_speed_limits(policy):
 
 def test_odometry_is_taken_at_the_scan_stamp(policy):
   tr = MemoryTransport()
-  node = ExploreNode(ExploreConfig(transport="memory", stop_twist_interval=0.0), policy, tr, log=lambda s: None)
+  node = ExploreNode(_memory_cfg(), policy, tr, log=lambda s: None)
   node.start()
   try:
     scan, odom = tr.publisher("/scan", M.LaserScan, SENSOR_QOS), tr.publisher("/odom", M.Odometry, SENSOR_QOS)
@@ -263,7 +266,7 @@ def test_odometry_is_taken_at_the_scan_stamp(policy):
 
 def test_stale_odometry_stops_the_robot(policy):
   tr = MemoryTransport()
-  node = ExploreNode(ExploreConfig(transport="memory", stop_twist_interval=0.0, odom_timeout=0.15), policy, tr, log=lambda s: None)
+  node = ExploreNode(_memory_cfg(odom_timeout=0.15), policy, tr, log=lambda s: None)
   node.start()
   try:
     cmds = []
@@ -374,7 +377,7 @@ def test_odometry_from_tf(policy):
   from aslam.ros2.transport import TF_QOS
 
   tr = MemoryTransport()
-  node = ExploreNode(ExploreConfig(transport="memory", stop_twist_interval=0.0, odom_source="tf"), policy, tr, log=lambda s: None)
+  node = ExploreNode(_memory_cfg(odom_source="tf"), policy, tr, log=lambda s: None)
   node.start()
   try:
     scan, tf = tr.publisher("/scan", M.LaserScan, SENSOR_QOS), tr.publisher("/tf", M.TFMessage, TF_QOS)
@@ -475,9 +478,9 @@ def test_a_policy_outside_the_nodes_speed_limits_is_refused(v_max):
   from aslam.safety import UserError
 
   with pytest.raises(UserError, match=r"hostile/policy\.onnx.*v_max"):
-    ExploreNode(ExploreConfig(transport="memory", stop_twist_interval=0.0), _fake_policy(v_max), MemoryTransport(), log=lambda s: None)
+    ExploreNode(_memory_cfg(), _fake_policy(v_max), MemoryTransport(), log=lambda s: None)
   with pytest.raises(UserError, match="w_max"):
-    ExploreNode(ExploreConfig(transport="memory", stop_twist_interval=0.0), _fake_policy(0.4, w_max=math.inf), MemoryTransport(), log=lambda s: None)
+    ExploreNode(_memory_cfg(), _fake_policy(0.4, w_max=math.inf), MemoryTransport(), log=lambda s: None)
 
 
 def _drive_once(cfg: ExploreConfig, pol, log=lambda s: None) -> tuple[float, float]:
@@ -500,7 +503,7 @@ def test_commands_are_clamped_to_the_nodes_own_limits():
   (a TurtleBot3 Burger) clamps a 0.4 m/s policy to 0.22 and says so; a faster policy (0.5) needs the limit raised."""
   from aslam.safety import UserError
 
-  free = ExploreConfig(transport="memory", stop_twist_interval=0.0, stop_distance=0.0)
+  free = _memory_cfg(stop_distance=0.0)
   assert _drive_once(free, _fake_policy(0.4)) == pytest.approx((0.4, 1.0))
   assert _drive_once(free, _fake_policy(0.3, 0.5)) == pytest.approx((0.3, 0.5))
   said = []
@@ -527,7 +530,7 @@ def test_a_bad_stamp_is_dropped_and_the_node_goes_on(policy):
   """Issue 25 item 4: one LaserScan with header.stamp.sec = -5 stopped the explorer (exit status 2). It is
   dropped and counted like any malformed message (odometry and TF too), and the next valid scan drives."""
   tr = MemoryTransport()
-  node = ExploreNode(ExploreConfig(transport="memory", stop_twist_interval=0.0), policy, tr, log=lambda s: None)
+  node = ExploreNode(_memory_cfg(), policy, tr, log=lambda s: None)
   node.start()
   try:
     cmds = []
@@ -558,7 +561,7 @@ def test_an_oversized_scan_is_dropped_before_it_is_processed(policy):
   """Issue 25 (low): a 300 k beam LaserScan was resampled (memory doubled, the loop stalled). Scans beyond
   max_scan_beams (8192) are dropped and counted without an array being made of them."""
   tr = MemoryTransport()
-  node = ExploreNode(ExploreConfig(transport="memory", stop_twist_interval=0.0), policy, tr, log=lambda s: None)
+  node = ExploreNode(_memory_cfg(), policy, tr, log=lambda s: None)
   node.start()
   try:
     n = 300_000
@@ -630,7 +633,7 @@ def test_absurd_policy_json_values_are_refused_naming_the_file(exported, tmp_pat
   meta = _meta_edit(json.loads(onnx.with_name("policy.json").read_text()), keys, value)
   onnx.with_name("policy.json").write_text(json.dumps(meta))
   with pytest.raises(UserError, match=needle) as e:
-    ExploreNode(ExploreConfig(transport="memory", stop_twist_interval=0.0), load_explorer(onnx), MemoryTransport(), log=lambda s: None)
+    ExploreNode(_memory_cfg(), load_explorer(onnx), MemoryTransport(), log=lambda s: None)
   assert "policy" in str(e.value)
 
 
